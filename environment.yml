@@ -1,0 +1,26 @@
+# conda env create -f environment.yml && conda activate hmdlib && pip install -e ".[test]"
+# Keep in sync with pyproject.toml (tests/test_packaging.py checks it).
+name: hmdlib
+channels:
+  - pytorch
+  - conda-forge
+dependencies:
+  - python>=3.10
+  - pytorch>=2.1,<3
+  - numpy>=1.24
+  - scipy>=1.10
+  - matplotlib>=3.7
+  - seaborn>=0.13
+  - emcee>=3.1
+  - corner>=2.2
+  - tqdm>=4.65
+  - jupyterlab>=4.0
+  - ipykernel>=6.25
+  - pytest>=7.4
+  - nbval>=0.11
+  - hypothesis>=6.80
+  - ruff>=0.5
+  - pyyaml>=6
+  - pip
+  - pip:
+      - roma>=1.4

@@ -1,0 +1,17 @@
+"""hmdlib's own exception types: every message names the file or argument and what is wrong."""
+
+
+class HmdError(Exception):
+    """Base class of hmdlib's errors."""
+
+
+class MotionDataError(HmdError, ValueError):
+    """A motion file or sequence is malformed, unsupported or inconsistent (the message names the file)."""
+
+
+class ConfigError(HmdError, ValueError):
+    """A configuration file or field is invalid (the message names the field)."""
+
+
+class CheckpointError(HmdError, ValueError):
+    """A checkpoint cannot be loaded: missing, corrupt, or incompatible with the requested model."""

@@ -1,0 +1,69 @@
+#!/usr/bin/env bash
+# One entry point for the project's routine jobs, on a fresh machine with only Python 3.10+.
+#
+#   bash scripts/dev.sh notebooks   # set up .venv, execute the notebook suite into build/notebooks/
+#   bash scripts/dev.sh test        # set up .venv, lint, run all tests (pytest + nbval on notebooks/)
+#   bash scripts/dev.sh setup       # only create/update .venv
+#   bash scripts/dev.sh bench       # run the benchmarks (prints ours beside a reference, with ratios)
+#
+# Setup is idempotent: it reinstalls only when pyproject.toml or this script changed.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PYTHON=${PYTHON:-python3}
+VENV=${HMD_VENV:-.venv}
+TORCH_VERSION=2.13.0  # a CPU build on the project machines; install it first so nothing pulls a CUDA build
+
+setup() {
+    if [ ! -x "$VENV/bin/python" ]; then
+        "$PYTHON" -c 'import sys; assert sys.version_info >= (3, 10), "hmdlib needs Python 3.10+"'
+        "$PYTHON" -m venv "$VENV"
+    fi
+    local stamp
+    stamp="$VENV/.hmdlib-setup-$(cat pyproject.toml scripts/dev.sh | sha256sum | cut -c1-16)"
+    if [ ! -f "$stamp" ]; then
+        "$VENV/bin/python" -m pip install --quiet --upgrade pip
+        "$VENV/bin/python" -m pip install --quiet "torch==$TORCH_VERSION"
+        "$VENV/bin/python" -m pip install --quiet -e ".[test]"
+        # A kernel named for the venv, so JupyterLab (from any install) opens the notebooks in it.
+        "$VENV/bin/python" -m ipykernel install --sys-prefix --name hmdlib --display-name "Python (hmdlib)" >/dev/null
+        rm -f "$VENV"/.hmdlib-setup-*
+        touch "$stamp"
+    fi
+}
+
+run_notebooks() {
+    mkdir -p build/notebooks
+    local nb
+    for nb in notebooks/[0-9][0-9]_*.ipynb; do
+        [ -e "$nb" ] || { echo "no notebooks found in notebooks/" >&2; exit 1; }
+        echo "== executing $nb"
+        "$VENV/bin/jupyter" nbconvert --to notebook --execute --ExecutePreprocessor.timeout=900 \
+            --ExecutePreprocessor.kernel_name=python3 --output-dir build/notebooks "$nb" --log-level WARN
+    done
+    echo "executed notebooks are in build/notebooks/"
+}
+
+run_tests() {
+    "$VENV/bin/ruff" check .
+    set +e
+    "$VENV/bin/python" -m pytest tests notebooks --nbval-lax --nbval-current-env \
+        --nbval-sanitize-with notebooks/nbval_sanitize.cfg -p no:cacheprovider "$@"
+    local rc=$?
+    set -e
+    if [ "$rc" -eq 5 ]; then
+        echo "pytest collected no tests: failing on purpose" >&2
+        exit 1
+    fi
+    exit "$rc"
+}
+
+cmd=${1:-}
+shift || true
+case "$cmd" in
+    setup) setup ;;
+    notebooks) setup; run_notebooks ;;
+    test) setup; run_tests "$@" ;;
+    bench) setup; for b in benchmarks/bench_*.py; do "$VENV/bin/python" "$b"; done ;;
+    *) echo "usage: bash scripts/dev.sh {setup|notebooks|test|bench}" >&2; exit 2 ;;
+esac
