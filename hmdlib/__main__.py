@@ -1,0 +1,5 @@
+import sys
+
+from hmdlib.cli import main
+
+sys.exit(main())

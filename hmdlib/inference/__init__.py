@@ -1,0 +1,1 @@
+"""Inference: latent-space MCMC with emcee, diagnostics, diversity of posterior samples."""

@@ -1,0 +1,1 @@
+"""Plots: stick figures and animations of the skeleton, the paper's figures."""
