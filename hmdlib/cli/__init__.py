@@ -16,7 +16,9 @@ SUBCOMMAND_MODULES = ("data", "train", "evaluate", "sweep", "figures")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hmd", description="hmdlib: full-body poses from a head-mounted device")
+    parser = argparse.ArgumentParser(
+        prog="hmd", description="hmdlib: full-body poses from a head-mounted device"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     for name in SUBCOMMAND_MODULES:
         try:

@@ -84,7 +84,9 @@ def _sample_angle(n: int, sigma: float, generator: torch.Generator | None, dtype
     out = torch.empty(0, dtype=torch.float64)
     while out.numel() < n:
         m = max(2 * (n - out.numel()), 64)
-        theta = sigma * torch.linalg.vector_norm(torch.randn(m, 3, generator=generator, dtype=torch.float64), dim=-1)
+        theta = sigma * torch.linalg.vector_norm(
+            torch.randn(m, 3, generator=generator, dtype=torch.float64), dim=-1
+        )
         u = torch.rand(m, generator=generator, dtype=torch.float64)
         accept_prob = torch.where(
             theta > 1e-6, 2.0 * (1.0 - torch.cos(theta)) / theta.clamp_min(1e-6) ** 2, torch.ones_like(theta)
@@ -150,7 +152,10 @@ class SE3ConcentratedGaussian:
     """
 
     def __init__(
-        self, mean: Tensor, sigma_translation: float = SIGMA_TRANSLATION, sigma_rotation: float = SIGMA_ROTATION
+        self,
+        mean: Tensor,
+        sigma_translation: float = SIGMA_TRANSLATION,
+        sigma_rotation: float = SIGMA_ROTATION,
     ):
         if sigma_translation <= 0:
             raise ValueError(f"sigma_translation must be positive, got {sigma_translation}")
@@ -160,7 +165,9 @@ class SE3ConcentratedGaussian:
         self.sigma_translation = float(sigma_translation)
         self.rotation = SO3ConcentratedGaussian(se3.rotation(mean), sigma_rotation)
         self.sigma_rotation = self.rotation.sigma_rotation
-        self.log_normalizer = 1.5 * math.log(2.0 * math.pi * self.sigma_translation**2) + self.rotation.log_normalizer
+        self.log_normalizer = (
+            1.5 * math.log(2.0 * math.pi * self.sigma_translation**2) + self.rotation.log_normalizer
+        )
 
     @property
     def batch_shape(self) -> torch.Size:

@@ -105,7 +105,7 @@ UPPER_BODY = tuple(j for j in range(NUM_JOINTS) if j not in LOWER_BODY)
 
 def _depth_levels(parents: tuple[int, ...]) -> tuple[tuple[int, ...], ...]:
     depth = []
-    for j, p in enumerate(parents):
+    for p in parents:
         depth.append(0 if p < 0 else depth[p] + 1)
     return tuple(tuple(j for j in range(len(parents)) if depth[j] == d) for d in range(max(depth) + 1))
 
