@@ -1,1 +1,69 @@
-"""Inference: latent-space MCMC with emcee, diagnostics, diversity of posterior samples."""
+"""Inference: latent-space MCMC with emcee, MCMC diagnostics, diversity and two-sample statistics.
+
+See docs/inference.md for the target, the seeding of emcee and the formulas.
+"""
+
+from hmdlib.inference.diagnostics import (
+    autocorrelation_is_reliable,
+    autocorrelation_time,
+    effective_sample_size,
+    gelman_rubin,
+    split_rhat,
+)
+from hmdlib.inference.diversity import (
+    Coverage,
+    TwoSampleTest,
+    average_pairwise_distance,
+    coverage,
+    energy_distance,
+    head_hands_fit,
+    joint_positions,
+    median_heuristic_bandwidth,
+    mmd,
+    per_joint_spread,
+    permutation_test,
+    pose_features,
+    spread_by_body_part,
+)
+from hmdlib.inference.errors import InferenceInputError
+from hmdlib.inference.latent_posterior import HeadHandsLatentPosterior, global_poses_of
+from hmdlib.inference.mcmc import (
+    MAPEstimate,
+    MCMCResult,
+    find_map,
+    initial_ball,
+    initial_from_samples,
+    run_emcee,
+    seeded_random_state,
+)
+
+__all__ = [
+    "autocorrelation_is_reliable",
+    "autocorrelation_time",
+    "effective_sample_size",
+    "gelman_rubin",
+    "split_rhat",
+    "Coverage",
+    "TwoSampleTest",
+    "average_pairwise_distance",
+    "coverage",
+    "energy_distance",
+    "head_hands_fit",
+    "joint_positions",
+    "median_heuristic_bandwidth",
+    "mmd",
+    "per_joint_spread",
+    "permutation_test",
+    "pose_features",
+    "spread_by_body_part",
+    "InferenceInputError",
+    "HeadHandsLatentPosterior",
+    "global_poses_of",
+    "MAPEstimate",
+    "MCMCResult",
+    "find_map",
+    "initial_ball",
+    "initial_from_samples",
+    "run_emcee",
+    "seeded_random_state",
+]

@@ -1,0 +1,153 @@
+"""MCMC diagnostics: integrated autocorrelation time, effective sample size, rank-normalised split-R-hat.
+
+* Integrated autocorrelation time (Sokal 1997; Goodman & Weare 2010), estimated by
+  :func:`emcee.autocorr.integrated_time` from the walker-averaged normalised autocorrelation function
+  ``rho(k)`` with Sokal's automatic window ``M`` (the smallest ``M >= c tau(M)``):
+
+      tau = 1 + 2 sum_{k=1}^{M} rho(k).
+
+  It is called with ``tol=0`` so that short chains return an estimate instead of raising; trust it when
+  the chain is longer than ``50 tau`` (:func:`autocorrelation_is_reliable`, emcee's rule of thumb).
+* Effective sample size of a chain of ``N`` steps and ``W`` walkers: ``ESS = N W / tau``.
+* Rank-normalised split-R-hat (Vehtari, Gelman, Simpson, Carpenter, Buerkner 2021, "Rank-normalization,
+  folding, and localization: an improved R-hat", Bayesian Analysis 16(2)): split each of ``C`` chains in
+  halves (``2C`` chains of ``n`` draws), replace the draws by the normal scores of their pooled ranks,
+  ``z = Phi^{-1}((r - 3/8) / (S + 1/4))``, and compute the classic Gelman-Rubin statistic
+
+      W = mean_j s_j^2,  B = n / (2C - 1) sum_j (zbar_j - zbar)^2,
+      var+ = (n - 1) / n W + B / n,  R-hat = sqrt(var+ / W);
+
+  on ``z`` (bulk R-hat) and on the normal scores of the folded draws ``|x - median(x)|`` (tail R-hat,
+  which detects chains that differ in scale). The reported value is the maximum of the two. Vehtari et
+  al. recommend using the draws only when ``R-hat < 1.01``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from emcee.autocorr import integrated_time
+from scipy.special import ndtri
+from scipy.stats import rankdata
+
+from hmdlib.inference.errors import InferenceInputError
+
+__all__ = [
+    "autocorrelation_time",
+    "autocorrelation_is_reliable",
+    "effective_sample_size",
+    "split_rhat",
+    "gelman_rubin",
+]
+
+
+def _as_chain(chain, name: str) -> np.ndarray:
+    x = np.asarray(chain, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[:, None, None]
+    elif x.ndim == 2:
+        x = x[:, :, None]
+    if x.ndim != 3:
+        raise InferenceInputError(
+            f"{name} must have shape (steps,), (steps, walkers) or (steps, walkers, dim), got {x.shape}"
+        )
+    if x.shape[0] < 2:
+        raise InferenceInputError(f"{name} needs at least 2 steps, got {x.shape[0]}")
+    if not np.all(np.isfinite(x)):
+        raise InferenceInputError(f"{name} contains non-finite values")
+    return x
+
+
+def autocorrelation_time(chain, c: float = 5.0) -> np.ndarray:
+    """Integrated autocorrelation time per parameter, in steps (emcee's estimator with ``tol=0``).
+
+    chain: shape=(steps,), (steps, walkers) or (steps, walkers, dim) -> np.ndarray shape=(dim,)
+    (dim = 1 for the first two layouts). Never raises or warns on short chains: check the result with
+    :func:`autocorrelation_is_reliable`.
+    """
+    x = _as_chain(chain, "chain")
+    return np.asarray(integrated_time(x, c=c, tol=0, quiet=True), dtype=np.float64)
+
+
+def autocorrelation_is_reliable(num_steps: int, tau, factor: float = 50.0) -> bool:
+    """True when the chain is long enough to trust ``tau``: ``num_steps > factor * max(tau)``."""
+    tau = np.asarray(tau, dtype=np.float64)
+    return bool(np.all(np.isfinite(tau)) and num_steps > factor * float(np.max(tau)))
+
+
+def effective_sample_size(chain, tau=None, c: float = 5.0) -> np.ndarray:
+    """``ESS = steps * walkers / tau`` per parameter.
+
+    chain: shape=(steps,), (steps, walkers) or (steps, walkers, dim); tau: shape=(dim,) or None (estimated)
+    -> np.ndarray shape=(dim,)
+    """
+    x = _as_chain(chain, "chain")
+    tau = autocorrelation_time(x, c=c) if tau is None else np.asarray(tau, dtype=np.float64)
+    return x.shape[0] * x.shape[1] / tau
+
+
+def _as_chains(chains, min_steps: int) -> np.ndarray:
+    x = np.asarray(chains, dtype=np.float64)
+    if x.ndim == 2:
+        x = x[:, :, None]
+    if x.ndim != 3:
+        raise InferenceInputError(
+            f"chains must have shape (chains, steps) or (chains, steps, dim), got {x.shape}"
+        )
+    if x.shape[1] < min_steps:
+        raise InferenceInputError(f"chains need at least {min_steps} steps each, got {x.shape[1]}")
+    if not np.all(np.isfinite(x)):
+        raise InferenceInputError("chains contains non-finite values")
+    return x
+
+
+def gelman_rubin(chains) -> np.ndarray:
+    """Classic Gelman-Rubin R-hat ``sqrt(var+ / W)`` of the given chains, without splitting or ranks.
+
+    chains: shape=(chains, steps) or (chains, steps, dim) -> np.ndarray shape=(dim,). NaN where every
+    chain is constant (W = 0).
+    """
+    x = _as_chains(chains, min_steps=2)
+    m, n = x.shape[0], x.shape[1]
+    if m < 2:
+        raise InferenceInputError(f"chains: R-hat needs at least 2 chains, got {m}")
+    means = x.mean(axis=1)
+    within = x.var(axis=1, ddof=1).mean(axis=0)
+    between = n * means.var(axis=0, ddof=1)
+    var_plus = (n - 1) / n * within + between / n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(within > 0, np.sqrt(var_plus / np.where(within > 0, within, 1.0)), np.nan)
+
+
+def _split(x: np.ndarray) -> np.ndarray:
+    n = x.shape[1] // 2
+    # the middle draw of an odd-length chain is dropped, as in Vehtari et al.
+    return np.concatenate([x[:, :n], x[:, x.shape[1] - n :]], axis=0)
+
+
+def _normal_scores(x: np.ndarray) -> np.ndarray:
+    """Per parameter, ``Phi^{-1}((r - 3/8) / (S + 1/4))`` of the pooled average ranks r. x: (m, n, d)."""
+    m, n, d = x.shape
+    flat = x.reshape(m * n, d)
+    ranks = rankdata(flat, method="average", axis=0)
+    return ndtri((ranks - 0.375) / (m * n + 0.25)).reshape(m, n, d)
+
+
+def split_rhat(chains, method: str = "rank") -> np.ndarray:
+    """Rank-normalised split-R-hat of Vehtari et al. (2021): ``max(bulk, tail)`` per parameter.
+
+    chains: shape=(chains, steps) or (chains, steps, dim), independent chains (for an emcee ensemble, each
+    walker may be passed as a chain, as ArviZ does); method: "rank" (default), "bulk", "tail", or "split"
+    (the classic split-R-hat without rank normalisation) -> np.ndarray shape=(dim,).
+    """
+    s = _split(_as_chains(chains, min_steps=4))
+    if method == "split":
+        return gelman_rubin(s)
+    bulk = gelman_rubin(_normal_scores(s))
+    if method == "bulk":
+        return bulk
+    tail = gelman_rubin(_normal_scores(np.abs(s - np.median(s.reshape(-1, s.shape[-1]), axis=0))))
+    if method == "tail":
+        return tail
+    if method != "rank":
+        raise InferenceInputError(f"method must be 'rank', 'bulk', 'tail' or 'split', got {method!r}")
+    return np.fmax(bulk, tail)

@@ -1,0 +1,258 @@
+"""Affine-invariant ensemble MCMC in latent space with emcee, seeded reproducibly, and its initialisation.
+
+:func:`run_emcee` wraps :class:`emcee.EnsembleSampler` (Goodman & Weare 2010; Foreman-Mackey et al. 2013)
+with ``vectorize=True``: the log-probability receives all ``W`` walkers of a half-ensemble at once,
+``(W', d) -> (W',)``, so a neural decoder runs one batched forward pass per proposal instead of ``W'``.
+
+Seeding. ``EnsembleSampler`` draws every random number (move choice, stretch factors, accept tests)
+from a private legacy ``numpy.random.RandomState`` that it initialises by *copying numpy's global state*
+when it is built. :func:`run_emcee` never touches the global state: it builds a ``RandomState`` on an
+``MT19937`` bit generator seeded from ``seed`` and installs its state through emcee's public
+``sampler.random_state`` setter (checked, since that setter fails silently), so the same seed gives the
+same chain whatever numpy's global state is.
+
+Quiet. Warnings raised while sampling (e.g. numpy's ``inf - inf`` when walkers sit at ``log p = -inf``)
+and records of the ``emcee`` logger are captured into :attr:`MCMCResult.warnings` instead of stderr.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import emcee
+import numpy as np
+import torch
+from emcee.ensemble import walkers_independent
+
+from hmdlib.inference.diagnostics import autocorrelation_is_reliable, autocorrelation_time
+from hmdlib.inference.errors import InferenceInputError
+
+Tensor = torch.Tensor
+
+__all__ = [
+    "MCMCResult",
+    "MAPEstimate",
+    "run_emcee",
+    "seeded_random_state",
+    "initial_from_samples",
+    "initial_ball",
+    "find_map",
+]
+
+SeedLike = int | np.random.SeedSequence | np.random.Generator
+
+
+@dataclass(frozen=True)
+class MCMCResult:
+    """The output of :func:`run_emcee`.
+
+    chain: (num_steps, W, d), every step including burn-in; log_prob: (num_steps, W);
+    samples: (n, d) = ``chain[burn_in::thin]`` flattened over walkers (step-major); samples_log_prob: (n,);
+    acceptance_fraction: (W,); autocorr_time: (d,) integrated autocorrelation time in steps of the
+    post-burn-in chain (emcee, ``tol=0``); autocorr_reliable: ``num_steps - burn_in > 50 max(tau)``;
+    effective_sample_size: (d,) ``(num_steps - burn_in) W / tau``; warnings: captured messages.
+    """
+
+    chain: np.ndarray
+    log_prob: np.ndarray
+    samples: np.ndarray
+    samples_log_prob: np.ndarray
+    acceptance_fraction: np.ndarray
+    autocorr_time: np.ndarray
+    autocorr_reliable: bool
+    effective_sample_size: np.ndarray
+    burn_in: int
+    thin: int
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.chain.shape[0])
+
+    @property
+    def num_walkers(self) -> int:
+        return int(self.chain.shape[1])
+
+    def post_burn_in(self) -> np.ndarray:
+        """The chain after burn-in, unthinned: (num_steps - burn_in, W, d)."""
+        return self.chain[self.burn_in :]
+
+    def walker_chains(self) -> np.ndarray:
+        """Post-burn-in chain as (W, steps, d), one row per walker: the layout of :func:`split_rhat`."""
+        return np.swapaxes(self.post_burn_in(), 0, 1)
+
+
+def seeded_random_state(seed: SeedLike) -> np.random.RandomState:
+    """A legacy ``RandomState`` (the type emcee's moves call) on an ``MT19937`` seeded from ``seed``.
+
+    seed: int, ``SeedSequence``, or a ``numpy.random.Generator`` (one draw from it gives the entropy).
+    """
+    if isinstance(seed, np.random.Generator):
+        seed = np.random.SeedSequence(seed.integers(0, 2**63, size=2).tolist())
+    elif isinstance(seed, (bool, np.bool_)) or not isinstance(
+        seed, (int, np.integer, np.random.SeedSequence)
+    ):
+        raise InferenceInputError(
+            f"seed must be an int, SeedSequence or numpy Generator, got {type(seed).__name__}"
+        )
+    elif not isinstance(seed, np.random.SeedSequence) and seed < 0:
+        raise InferenceInputError(f"seed must be non-negative, got {seed}")
+    return np.random.RandomState(np.random.MT19937(seed))
+
+
+def _install_random_state(sampler: emcee.EnsembleSampler, rng: np.random.RandomState) -> None:
+    sampler.random_state = rng.get_state()
+    got, want = sampler.random_state, rng.get_state()
+    if not (np.array_equal(got[1], want[1]) and got[2] == want[2]):  # the setter swallows errors
+        raise RuntimeError("could not seed emcee.EnsembleSampler through its random_state setter")
+
+
+class _LogCapture(logging.Handler):
+    def __init__(self):
+        super().__init__(level=logging.DEBUG)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(f"emcee log {record.levelname}: {record.getMessage()}")
+
+
+def run_emcee(
+    log_prob: Callable[[np.ndarray], np.ndarray],
+    initial,
+    num_steps: int,
+    burn_in: int = 0,
+    thin: int = 1,
+    seed: SeedLike = 0,
+    moves: Sequence | object | None = None,
+    progress: bool = False,
+    vectorize: bool = True,
+) -> MCMCResult:
+    """Run ``emcee.EnsembleSampler`` for ``num_steps`` steps from ``initial`` and summarise the chain.
+
+    log_prob: ``(W', d) -> (W',)`` float64 when ``vectorize`` (emcee calls it on half-ensembles),
+    ``(d,) -> float`` otherwise; ``-inf`` marks zero density. initial: (W, d) with ``W >= 2 d`` linearly
+    independent walkers. moves: passed to emcee (default: its stretch move, a = 2). seed: see
+    :func:`seeded_random_state`; the same seed gives the same chain. progress: emcee's tqdm bar.
+    -> :class:`MCMCResult`.
+    """
+    x0 = np.array(initial, dtype=np.float64, copy=True)
+    if x0.ndim != 2:
+        raise InferenceInputError(f"initial must have shape (walkers, dim), got {x0.shape}")
+    num_walkers, dim = x0.shape
+    if num_walkers < 2 * dim:
+        raise InferenceInputError(
+            f"initial: emcee needs walkers >= 2 * dim, got {num_walkers} walkers for dim {dim}"
+        )
+    if not walkers_independent(x0):
+        raise InferenceInputError(
+            "initial: walkers must be finite and linearly independent (spread them, e.g. initial_ball)"
+        )
+    for name, value, low in (("num_steps", num_steps, 1), ("burn_in", burn_in, 0), ("thin", thin, 1)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise InferenceInputError(f"{name} must be an integer >= {low}, got {value!r}")
+    if burn_in >= num_steps:
+        raise InferenceInputError(f"burn_in ({burn_in}) must be smaller than num_steps ({num_steps})")
+
+    sampler = emcee.EnsembleSampler(num_walkers, dim, log_prob, moves=moves, vectorize=vectorize)
+    _install_random_state(sampler, seeded_random_state(seed))
+
+    logger = logging.getLogger("emcee")
+    handler, propagate = _LogCapture(), logger.propagate
+    logger.addHandler(handler)
+    logger.propagate = False
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            sampler.run_mcmc(x0, int(num_steps), progress=progress)
+            chain = sampler.get_chain()
+            lp = sampler.get_log_prob()
+            kept = chain[burn_in:]
+            tau = autocorrelation_time(kept) if np.all(np.isfinite(kept)) else np.full(dim, np.nan)
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = propagate
+    messages = tuple(f"{w.category.__name__}: {w.message}" for w in caught) + tuple(handler.messages)
+    return MCMCResult(
+        chain=chain,
+        log_prob=lp,
+        samples=chain[burn_in::thin].reshape(-1, dim),
+        samples_log_prob=lp[burn_in::thin].reshape(-1),
+        acceptance_fraction=np.asarray(sampler.acceptance_fraction, dtype=np.float64),
+        autocorr_time=tau,
+        autocorr_reliable=autocorrelation_is_reliable(kept.shape[0], tau),
+        effective_sample_size=kept.shape[0] * num_walkers / tau,
+        burn_in=int(burn_in),
+        thin=int(thin),
+        warnings=messages,
+    )
+
+
+def initial_from_samples(samples, num_walkers: int, generator: np.random.Generator) -> np.ndarray:
+    """Walker positions drawn without replacement from samples of the amortised posterior q(z | x).
+
+    samples: (M, d) array or tensor with ``M >= num_walkers`` -> np.ndarray (num_walkers, d) float64.
+    Starting from q spreads the ensemble over the region q believes in; MCMC then corrects q's bias.
+    """
+    if isinstance(samples, Tensor):
+        samples = samples.detach().cpu().double().numpy()
+    s = np.asarray(samples, dtype=np.float64)
+    if s.ndim != 2:
+        raise InferenceInputError(f"samples must have shape (M, d), got {s.shape}")
+    if s.shape[0] < num_walkers:
+        raise InferenceInputError(f"samples: need at least num_walkers={num_walkers} rows, got {s.shape[0]}")
+    return s[generator.choice(s.shape[0], size=num_walkers, replace=False)].copy()
+
+
+def initial_ball(center, num_walkers: int, generator: np.random.Generator, scale: float = 1e-2) -> np.ndarray:
+    """``center + scale * N(0, I)`` for each walker: a small ball, e.g. around the MAP.
+
+    center: (d,) array or tensor -> np.ndarray (num_walkers, d) float64.
+    """
+    if isinstance(center, Tensor):
+        center = center.detach().cpu().double().numpy()
+    c = np.asarray(center, dtype=np.float64)
+    if c.ndim != 1:
+        raise InferenceInputError(f"center must have shape (d,), got {c.shape}")
+    if not scale > 0:
+        raise InferenceInputError(f"scale must be positive, got {scale}")
+    return c[None, :] + scale * generator.standard_normal((num_walkers, c.shape[0]))
+
+
+class MAPEstimate(NamedTuple):
+    """z: (d,) the best optimum found; log_prob: its value; all_z: (K, d) every start's optimum; all_log_prob: (K,)."""
+
+    z: Tensor
+    log_prob: float
+    all_z: Tensor
+    all_log_prob: Tensor
+
+
+def find_map(
+    log_prob: Callable[[Tensor], Tensor], initial: Tensor, num_steps: int = 300, lr: float = 0.05
+) -> MAPEstimate:
+    """Multi-start maximisation of a differentiable log density by Adam, all starts in one batch.
+
+    log_prob: ``(K, d) -> (K,)`` torch function (e.g. ``HeadHandsLatentPosterior.log_prob_torch``);
+    initial: (K, d) starting points (e.g. the means of q(z | x) plus prior draws). The starts are
+    independent because the objective is the sum of their log densities.
+    """
+    if not isinstance(initial, Tensor) or initial.ndim != 2:
+        raise InferenceInputError("initial must be a (K, d) torch.Tensor")
+    z = initial.detach().clone().requires_grad_(True)
+    optimiser = torch.optim.Adam([z], lr=lr)
+    with torch.enable_grad():
+        for _ in range(num_steps):
+            optimiser.zero_grad(set_to_none=True)
+            loss = -log_prob(z).sum()
+            (grad,) = torch.autograd.grad(loss, z)
+            z.grad = grad
+            optimiser.step()
+    with torch.no_grad():
+        final = log_prob(z).detach()
+        final = torch.where(torch.isfinite(final), final, torch.full_like(final, -torch.inf))
+        best = int(torch.argmax(final))
+    return MAPEstimate(z[best].detach().clone(), float(final[best]), z.detach().clone(), final)

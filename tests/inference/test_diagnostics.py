@@ -1,0 +1,118 @@
+"""Diagnostics on chains with known answers: AR(1) autocorrelation time, R-hat on known cases."""
+
+import warnings
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+from scipy.stats import norm, rankdata
+
+from hmdlib.inference import (
+    InferenceInputError,
+    autocorrelation_is_reliable,
+    autocorrelation_time,
+    effective_sample_size,
+    gelman_rubin,
+    split_rhat,
+)
+
+
+def ar1(rho: float, steps: int, walkers: int, rng: np.random.Generator) -> np.ndarray:
+    """Stationary AR(1), x_t = rho x_{t-1} + sqrt(1 - rho^2) e_t, unit variance; tau = (1 + rho) / (1 - rho)."""
+    e = rng.standard_normal((steps, walkers))
+    e[0] /= np.sqrt(1.0 - rho**2)  # start in the stationary law
+    return lfilter([np.sqrt(1.0 - rho**2)], [1.0, -rho], e, axis=0)
+
+
+def test_ar1_integrated_time_matches_closed_form():
+    rng = np.random.default_rng(0)
+    rhos = (0.0, 0.5, 0.9)
+    chain = np.stack([ar1(r, 20_000, 8, rng) for r in rhos], axis=-1)  # (steps, walkers, 3)
+    tau = autocorrelation_time(chain)
+    expected = np.array([(1 + r) / (1 - r) for r in rhos])
+    # Sokal's window estimator has relative sd ~ sqrt(2 (2M + 1) / (N W)) ~ 5% for tau = 19 here: allow 15%
+    np.testing.assert_allclose(tau, expected, rtol=0.15)
+    assert autocorrelation_is_reliable(chain.shape[0], tau)
+    np.testing.assert_allclose(effective_sample_size(chain, tau), 20_000 * 8 / tau)
+
+
+def test_short_chain_returns_estimate_quietly(capfd):
+    chain = ar1(0.9, 200, 4, np.random.default_rng(1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tau = autocorrelation_time(chain)
+    assert tau.shape == (1,) and np.isfinite(tau).all()
+    assert not autocorrelation_is_reliable(200, tau)  # 200 < 50 tau for tau near 19
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+
+
+def test_gelman_rubin_hand_computed_case():
+    # n = 4, chain means 1.5, 2.5: B = 4 * 0.5 = 2, W = 5/3, var+ = 3/4 W + B/4 = 1.75
+    chains = np.array([[0.0, 1, 2, 3], [1.0, 2, 3, 4]])
+    np.testing.assert_allclose(gelman_rubin(chains), [np.sqrt(1.75 / (5 / 3))], rtol=1e-12)
+
+
+def reference_rank_split_rhat(chains: np.ndarray) -> float:
+    """Vehtari et al. (2021), Section 4, written out loop by loop for one parameter."""
+    m, n = chains.shape
+    half = n // 2
+    split = [c[:half] for c in chains] + [c[n - half :] for c in chains]
+
+    def rhat(parts):
+        means = [np.mean(p) for p in parts]
+        w = np.mean([np.var(p, ddof=1) for p in parts])
+        b = half * np.var(means, ddof=1)
+        return np.sqrt(((half - 1) / half * w + b / half) / w)
+
+    def z_scores(parts):
+        pooled = np.concatenate(parts)
+        r = rankdata(pooled)
+        z = norm.ppf((r - 3 / 8) / (len(pooled) - 2 * 3 / 8 + 1))
+        return np.split(z, len(parts))
+
+    med = np.median(np.concatenate(split))
+    return max(rhat(z_scores(split)), rhat(z_scores([np.abs(p - med) for p in split])))
+
+
+def test_split_rhat_matches_reference_implementation():
+    rng = np.random.default_rng(2)
+    chains = rng.standard_normal((4, 101, 2)) * np.array([1.0, 3.0]) + np.array(
+        [[[0.0, 0.0]], [[0.3, 0.0]], [[0.0, 1.0]], [[0.0, 0.0]]]
+    )
+    got = split_rhat(chains)
+    want = [reference_rank_split_rhat(chains[..., k]) for k in range(2)]
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
+def test_split_rhat_known_cases():
+    rng = np.random.default_rng(3)
+    iid = rng.standard_normal((4, 1000))
+    assert split_rhat(iid)[0] < 1.01
+    assert split_rhat(np.repeat(iid[:1], 4, axis=0))[0] < 1.01  # identical copies of one good chain
+    stuck = iid + np.array([-3.0, -3.0, 3.0, 3.0])[:, None]  # two modes, two chains in each
+    assert split_rhat(stuck)[0] > 1.1
+    scaled = iid * np.array([1.0, 1.0, 1.0, 5.0])[:, None]  # same location, one chain 5x wider
+    assert split_rhat(scaled, method="bulk")[0] < 1.05
+    assert split_rhat(scaled, method="tail")[0] > 1.1 and split_rhat(scaled)[0] > 1.1
+    trend = np.repeat(np.linspace(-3, 3, 1000)[None], 4, axis=0) + 0.1 * iid  # every chain drifts alike
+    assert gelman_rubin(trend)[0] < 1.01 < 1.1 < split_rhat(trend, method="split")[0]
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(InferenceInputError, match="chains"):
+        split_rhat(np.zeros((2, 3)))
+    with pytest.raises(InferenceInputError, match="non-finite"):
+        autocorrelation_time(np.array([0.0, np.nan, 1.0]))
+    with pytest.raises(InferenceInputError, match="method"):
+        split_rhat(np.random.default_rng(0).standard_normal((2, 10)), method="nope")
+
+
+def test_split_rhat_agrees_with_arviz_stats_when_installed():
+    """Optional oracle: ArviZ's implementation (not a dependency; skipped when absent)."""
+    array_stats = pytest.importorskip("arviz_stats.base").array_stats
+    rng = np.random.default_rng(4)
+    chains = rng.standard_normal((4, 101, 2)) * np.array([1.0, 3.0]) + rng.standard_normal((4, 1, 2))
+    for ours, theirs in (("rank", "rank"), ("split", "split"), ("tail", "folded")):
+        want = array_stats.rhat(np.moveaxis(chains, -1, 0), chain_axis=-2, draw_axis=-1, method=theirs)
+        np.testing.assert_allclose(split_rhat(chains, method=ours), want, rtol=1e-10)
