@@ -84,7 +84,9 @@ def _left_jacobian_coefficients(theta2: Tensor) -> tuple[Tensor, Tensor]:
     small = theta2 < so3.small_angle_threshold(theta2.dtype)
     theta2_safe = torch.where(small, torch.ones_like(theta2), theta2)
     theta = torch.sqrt(theta2_safe)
-    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2_safe)
+    # 1 - cos(theta) = 2 sin^2(theta/2): b multiplies hat(phi) (size theta), so its relative error must be ~eps
+    half_sin = torch.sin(0.5 * theta)
+    b = torch.where(small, 0.5 - theta2 / 24.0, 2.0 * half_sin * half_sin / theta2_safe)
     c = torch.where(small, 1.0 / 6.0 - theta2 / 120.0, (theta - torch.sin(theta)) / (theta2_safe * theta))
     return b, c
 
@@ -101,19 +103,20 @@ def so3_left_jacobian(phi: Tensor) -> Tensor:
 
 
 def so3_left_jacobian_inverse(phi: Tensor) -> Tensor:
-    """``V(phi)^{-1} = I - hat(phi)/2 + e hat(phi)^2``, ``e = (1 - theta sin(theta) / (2 (1 - cos theta))) / theta^2``.
+    """``V(phi)^{-1} = I - hat(phi)/2 + e hat(phi)^2``, ``e = (1 - (theta/2) cot(theta/2)) / theta^2``.
 
-    Series ``e = 1/12 + theta^2/720`` near 0. Singular as theta -> 2 pi, never reached for theta <= pi.
+    (``(theta/2) cot(theta/2) = theta sin(theta) / (2 (1 - cos theta))``; the half-angle form avoids the
+    cancellation in ``1 - cos``, and the remaining error of ``e`` is ~eps/theta^2, harmless since ``e``
+    multiplies ``hat(phi)^2``.) Series ``e = 1/12 + theta^2/720`` near 0. Singular as theta -> 2 pi, never
+    reached for theta <= pi.
     phi: [..., 3] -> [..., 3, 3]
     """
     theta2 = (phi * phi).sum(-1)
     small = theta2 < so3.small_angle_threshold(theta2.dtype)
     theta2_safe = torch.where(small, torch.ones_like(theta2), theta2)
-    theta = torch.sqrt(theta2_safe)
+    half = 0.5 * torch.sqrt(theta2_safe)
     e = torch.where(
-        small,
-        1.0 / 12.0 + theta2 / 720.0,
-        (1.0 - theta * torch.sin(theta) / (2.0 * (1.0 - torch.cos(theta)))) / theta2_safe,
+        small, 1.0 / 12.0 + theta2 / 720.0, (1.0 - half * torch.cos(half) / torch.sin(half)) / theta2_safe
     )
     K = so3.hat(phi)
     eye = torch.eye(3, dtype=phi.dtype, device=phi.device)

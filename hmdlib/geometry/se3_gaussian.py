@@ -22,7 +22,8 @@ coordinates, divided by ``8 pi^2``, the volume of SO(3) in those coordinates.
 Samples are exact: ``R = R_mu exp(theta u)`` with ``u`` uniform on the sphere and ``theta`` drawn by
 rejection from the proposal ``theta ~ s2 * chi_3`` truncated to [0, pi], whose density ∝ theta^2 exp(...)
 dominates the target since ``1 - cos theta <= theta^2 / 2``; acceptance is ``2 (1 - cos theta) / theta^2``,
-at least 0.405.
+at least 0.405. For wide densities (s2 above about 2.3 rad, where the truncation would waste most
+proposals) the proposal is the angle of a Haar-uniform rotation, accepted with ``exp(-theta^2 / 2 s2^2)``.
 """
 
 from __future__ import annotations
@@ -49,18 +50,26 @@ _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(400)
 
 
 def so3_concentrated_log_normalizer(sigma_rotation: float | Tensor) -> Tensor:
-    """``log Z_R(s2)`` by 400-point Gauss-Legendre quadrature in float64 (exact to ~1e-13 for s2 >= 0.01).
+    """``log Z_R(s2)``, ``Z_R = (1/pi) ∫_0^pi exp(-theta^2 / 2 s2^2) (1 - cos theta) d theta``, in float64.
 
-    sigma_rotation: float or shape=[...] -> float64 tensor of shape [...]
+    400-point Gauss-Legendre quadrature on ``[0, min(pi, 20 s2)]`` (the integrand beyond ``20 s2`` is below
+    ``e^-200`` of its peak), with ``1 - cos = 2 sin^2(theta/2)`` and a log-sum-exp over the nodes, so it is
+    accurate to ~1e-13 (relative to Z_R) for any s2 > 0, including s2 << 0.01 where the tangent-Gaussian
+    limit takes over.
+
+    sigma_rotation: float or shape=[...] (positive) -> float64 tensor of shape [...]
     """
     s = torch.as_tensor(sigma_rotation, dtype=torch.float64)
-    if torch.any(s <= 0):
+    if not bool(torch.all(s > 0)):
         raise ValueError(f"sigma_rotation must be positive, got {sigma_rotation}")
-    theta = torch.as_tensor((_GL_NODES + 1.0) * (math.pi / 2.0), dtype=torch.float64)
-    w = torch.as_tensor(_GL_WEIGHTS * (math.pi / 2.0), dtype=torch.float64)
     s = s[..., None]
-    # log-sum-exp over nodes for small s2, where exp(-theta^2/2s^2) underflows for most nodes
-    log_terms = -(theta**2) / (2.0 * s**2) + torch.log1p(-torch.cos(theta)) + torch.log(w)
+    upper = torch.clamp(20.0 * s, max=math.pi)
+    nodes = torch.as_tensor(_GL_NODES, dtype=torch.float64)
+    weights = torch.as_tensor(_GL_WEIGHTS, dtype=torch.float64)
+    theta = (nodes + 1.0) * (upper / 2.0)
+    log_w = torch.log(weights) + torch.log(upper / 2.0)
+    log_one_minus_cos = math.log(2.0) + 2.0 * torch.log(torch.sin(theta / 2.0))
+    log_terms = -(theta**2) / (2.0 * s**2) + log_one_minus_cos + log_w
     return torch.logsumexp(log_terms, -1) - math.log(math.pi)
 
 
@@ -79,21 +88,46 @@ def so3_concentrated_angle_log_density(theta: Tensor, sigma_rotation: float) -> 
     return torch.log((1.0 - torch.cos(theta)) / math.pi) - theta**2 / (2.0 * sigma_rotation**2) - log_z
 
 
+def _chi3_envelope_mass(sigma: float) -> float:
+    """``(1/2pi) ∫_0^pi theta^2 exp(-theta^2 / 2 s^2) d theta``: the mass of the s*chi_3 envelope.
+
+    The rejection sampler's acceptance rate is ``Z_R / (this)`` with the s*chi_3 proposal and ``Z_R``
+    with the Haar-angle proposal; the sampler uses the proposal with the smaller envelope.
+    """
+    a = math.pi / sigma
+    return (
+        sigma**3
+        * (math.sqrt(math.pi / 2.0) * math.erf(a / math.sqrt(2.0)) - a * math.exp(-a * a / 2.0))
+        / (2.0 * math.pi)
+    )
+
+
 def _sample_angle(n: int, sigma: float, generator: torch.Generator | None, dtype) -> Tensor:
-    """n exact draws of theta by rejection from s * chi_3 truncated to [0, pi]."""
-    out = torch.empty(0, dtype=torch.float64)
-    while out.numel() < n:
-        m = max(2 * (n - out.numel()), 64)
-        theta = sigma * torch.linalg.vector_norm(
-            torch.randn(m, 3, generator=generator, dtype=torch.float64), dim=-1
-        )
+    """n exact draws of theta from ``(1 - cos theta) exp(-theta^2 / 2 s^2)`` on [0, pi], by rejection.
+
+    Proposal: ``s * chi_3`` truncated to [0, pi] (acceptance ``2 (1 - cos theta) / theta^2``) for
+    concentrated densities, the angle of a Haar-uniform rotation (acceptance ``exp(-theta^2 / 2 s^2)``) for
+    wide ones, whichever accepts more.
+    """
+    use_haar = _chi3_envelope_mass(sigma) > 1.0
+    chunks, count = [], 0
+    while count < n:
+        m = max(2 * (n - count), 64)
+        if use_haar:
+            q = torch.randn(m, 4, generator=generator, dtype=torch.float64)
+            theta = 2.0 * torch.atan2(torch.linalg.vector_norm(q[:, :3], dim=-1), q[:, 3].abs())
+            accept_prob = torch.exp(-(theta**2) / (2.0 * sigma**2))
+        else:
+            theta = sigma * torch.linalg.vector_norm(
+                torch.randn(m, 3, generator=generator, dtype=torch.float64), dim=-1
+            )
+            half_sinc = torch.sinc(theta / (2.0 * math.pi))  # sin(theta/2) / (theta/2), 1 at 0
+            accept_prob = (half_sinc * half_sinc) * (theta <= math.pi)
         u = torch.rand(m, generator=generator, dtype=torch.float64)
-        accept_prob = torch.where(
-            theta > 1e-6, 2.0 * (1.0 - torch.cos(theta)) / theta.clamp_min(1e-6) ** 2, torch.ones_like(theta)
-        )
-        keep = (theta <= math.pi) & (u < accept_prob)
-        out = torch.cat([out, theta[keep]])
-    return out[:n].to(dtype)
+        keep = theta[u < accept_prob]
+        chunks.append(keep)
+        count += keep.numel()
+    return torch.cat(chunks)[:n].to(dtype)
 
 
 def _uniform_unit_vectors(n: int, generator: torch.Generator | None, dtype) -> Tensor:

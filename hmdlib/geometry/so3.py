@@ -30,7 +30,9 @@ __all__ = [
     "compose",
     "inverse",
     "act",
+    "adjoint",
     "identity",
+    "uniform",
     "geodesic_angle",
     "squared_geodesic_angle",
     "axis_angle_to_matrix",
@@ -77,13 +79,31 @@ def identity(batch_shape: tuple[int, ...] = (), dtype=None, device=None) -> Tens
     return torch.eye(3, dtype=dtype, device=device).expand(*batch_shape, 3, 3).clone()
 
 
+def uniform(
+    batch_shape: tuple[int, ...] = (),
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype | None = None,
+    device=None,
+) -> Tensor:
+    """Haar-uniform random rotations, from normalised Gaussian quaternions (float64, then cast).
+
+    The angle of a uniform rotation has density ``(1 - cos theta) / pi`` on [0, pi].
+    -> shape=[*batch_shape, 3, 3]
+    """
+    q = torch.randn(*batch_shape, 4, generator=generator, dtype=torch.float64)
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    return quaternion_to_matrix(q).to(dtype=dtype or torch.get_default_dtype(), device=device)
+
+
 def _exp_coefficients(theta2: Tensor) -> tuple[Tensor, Tensor]:
     """a = sin(theta)/theta, b = (1 - cos(theta))/theta^2, NaN-safe at theta = 0."""
     small = theta2 < small_angle_threshold(theta2.dtype)
     theta2_safe = torch.where(small, torch.ones_like(theta2), theta2)
     theta_safe = torch.sqrt(theta2_safe)
     a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta_safe) / theta_safe)
-    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta_safe)) / theta2_safe)
+    # 1 - cos(theta) = 2 sin^2(theta/2): no cancellation for small theta
+    half_sin = torch.sin(0.5 * theta_safe)
+    b = torch.where(small, 0.5 - theta2 / 24.0, 2.0 * half_sin * half_sin / theta2_safe)
     return a, b
 
 
@@ -147,6 +167,11 @@ def inverse(R: Tensor) -> Tensor:
 def act(R: Tensor, p: Tensor) -> Tensor:
     """Rotate points: ``R @ p``. R: [..., 3, 3], p: [..., 3] -> [..., 3]"""
     return (R @ p[..., None])[..., 0]
+
+
+def adjoint(R: Tensor) -> Tensor:
+    """Adjoint of SO(3): ``R exp(phi) R^T = exp(R phi)``, so ``Ad_R = R``. [..., 3, 3] -> [..., 3, 3]"""
+    return R
 
 
 def geodesic_angle(A: Tensor, B: Tensor | None = None) -> Tensor:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import torch
 
+from hmdlib.errors import MotionDataError
 from hmdlib.geometry import se3
 from hmdlib.skeleton.smpl22 import Skeleton
 
@@ -22,11 +23,27 @@ Tensor = torch.Tensor
 __all__ = ["forward_kinematics", "forward_kinematics_naive", "global_to_local_rotations"]
 
 
-def _check(local_rotations: Tensor, skeleton: Skeleton) -> None:
-    if local_rotations.shape[-3:] != (skeleton.num_joints, 3, 3):
-        raise ValueError(
-            f"local_rotations must have shape [..., {skeleton.num_joints}, 3, 3], got {tuple(local_rotations.shape)}"
+def _check(local_rotations: Tensor, skeleton: Skeleton, name: str = "local_rotations") -> None:
+    if not isinstance(local_rotations, torch.Tensor):
+        raise MotionDataError(f"{name} must be a torch.Tensor, got {type(local_rotations).__name__}")
+    if local_rotations.ndim < 3 or local_rotations.shape[-3:] != (skeleton.num_joints, 3, 3):
+        raise MotionDataError(
+            f"{name} must have shape [..., {skeleton.num_joints}, 3, 3], got {tuple(local_rotations.shape)}"
         )
+
+
+def _root(root_position: Tensor | None, offsets: Tensor, batch: torch.Size) -> Tensor:
+    if root_position is None:
+        return offsets[0].expand(*batch, 3)
+    if root_position.shape[-1:] != (3,):
+        raise MotionDataError(f"root_position must have shape [..., 3], got {tuple(root_position.shape)}")
+    try:
+        return root_position.to(offsets.dtype).expand(*batch, 3)
+    except RuntimeError:
+        raise MotionDataError(
+            f"root_position of shape {tuple(root_position.shape)} does not broadcast to the batch shape "
+            f"{tuple(batch)} of local_rotations"
+        ) from None
 
 
 def forward_kinematics(
@@ -34,41 +51,48 @@ def forward_kinematics(
 ) -> Tensor:
     """Global SE(3) poses of all joints, batched over leading dimensions.
 
-    Walks the tree one depth level at a time (8 batched matmuls for SMPL-22 instead of 22).
+    Composes rotations and translations separately, ``R_j = R_p Omega_j`` and ``t_j = t_p + R_p o_j``,
+    joint by joint on contiguous ``[..., 3, 3]`` slices, and builds the 4x4 matrices once at the end. On CPU
+    this is 2-4x faster than 4x4 products (:func:`forward_kinematics_naive`) and faster than batching the
+    tree by depth level, whose gathers and scatters cost more than the 14 saved products (see
+    ``benchmarks/bench_geometry.py`` and docs/geometry.md).
 
-    local_rotations: shape=[..., 22, 3, 3]; root_position: shape=[..., 3] (default: the rest pelvis)
-    -> shape=[..., 22, 4, 4]
+    local_rotations: shape=[..., 22, 3, 3]; root_position: shape=[..., 3] broadcastable to the batch
+    (default: the rest pelvis) -> shape=[..., 22, 4, 4]. Raises :class:`~hmdlib.errors.MotionDataError`
+    on wrong shapes.
     """
     skeleton = skeleton or Skeleton.smpl_mean()
     _check(local_rotations, skeleton)
-    dtype, device = local_rotations.dtype, local_rotations.device
     batch = local_rotations.shape[:-3]
-    offsets = skeleton.offsets.to(dtype=dtype, device=device).expand(*batch, -1, 3)
-    if root_position is not None:
-        offsets = offsets.clone()
-        offsets[..., 0, :] = root_position.expand(*batch, 3)
-    local = se3.from_rotation_translation(local_rotations, offsets)  # [..., J, 4, 4]
-    parents = torch.tensor([max(p, 0) for p in skeleton.parents], device=device)
-    out = local.clone()
-    for level in skeleton.levels[1:]:
-        idx = torch.tensor(level, device=device)
-        out[..., idx, :, :] = out[..., parents[idx], :, :] @ local[..., idx, :, :]
-    return out
+    offsets = skeleton.offsets.to(dtype=local_rotations.dtype, device=local_rotations.device)
+    rotations: list[Tensor] = []
+    translations: list[Tensor] = []
+    for j, p in enumerate(skeleton.parents):
+        omega = local_rotations[..., j, :, :]
+        if p < 0:
+            rotations.append(omega)
+            translations.append(_root(root_position, offsets, batch))
+        else:
+            R_p = rotations[p]
+            rotations.append(R_p @ omega)
+            translations.append(translations[p] + R_p @ offsets[j])
+    return se3.from_rotation_translation(torch.stack(rotations, -3), torch.stack(translations, -2))
 
 
 def forward_kinematics_naive(
     local_rotations: Tensor, root_position: Tensor | None = None, skeleton: Skeleton | None = None
 ) -> Tensor:
-    """Reference implementation: one joint at a time, for tests and benchmarks. Same shapes as above."""
+    """Reference implementation: one 4x4 product ``T_parent @ [[Omega_j, o_j], [0, 1]]`` per joint.
+
+    For tests and benchmarks. Same shapes and errors as :func:`forward_kinematics`.
+    """
     skeleton = skeleton or Skeleton.smpl_mean()
     _check(local_rotations, skeleton)
     offsets = skeleton.offsets.to(local_rotations)
     batch = local_rotations.shape[:-3]
     globals_ = []
     for j, p in enumerate(skeleton.parents):
-        o = offsets[j].expand(*batch, 3)
-        if j == 0 and root_position is not None:
-            o = root_position.expand(*batch, 3)
+        o = _root(root_position, offsets, batch) if j == 0 else offsets[j].expand(*batch, 3)
         T = se3.from_rotation_translation(local_rotations[..., j, :, :], o)
         globals_.append(T if p < 0 else globals_[p] @ T)
     return torch.stack(globals_, -3)
@@ -80,7 +104,7 @@ def global_to_local_rotations(global_rotations: Tensor, skeleton: Skeleton | Non
     global_rotations: shape=[..., 22, 3, 3] -> shape=[..., 22, 3, 3]
     """
     skeleton = skeleton or Skeleton.smpl_mean()
-    _check(global_rotations, skeleton)
+    _check(global_rotations, skeleton, "global_rotations")
     parents = [max(p, 0) for p in skeleton.parents]
     parent_R = global_rotations[..., parents, :, :].clone()
     parent_R[..., 0, :, :] = torch.eye(3, dtype=global_rotations.dtype, device=global_rotations.device)

@@ -8,11 +8,14 @@ rest joints (e.g. for a body shape) with :meth:`Skeleton.from_rest_joints` or :f
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from hmdlib.errors import MotionDataError
 
 __all__ = [
     "NUM_JOINTS",
@@ -83,7 +86,9 @@ def joint_index(name: str) -> int:
     try:
         return JOINT_NAMES.index(name)
     except ValueError:
-        raise ValueError(f"unknown SMPL joint {name!r}; known joints: {', '.join(JOINT_NAMES)}") from None
+        raise MotionDataError(
+            f"unknown SMPL joint {name!r}; known joints: {', '.join(JOINT_NAMES)}"
+        ) from None
 
 
 PELVIS = 0
@@ -125,11 +130,17 @@ class Skeleton:
     def __post_init__(self):
         n = len(self.parents)
         if tuple(self.rest_joints.shape) != (n, 3):
-            raise ValueError(f"rest_joints must have shape ({n}, 3), got {tuple(self.rest_joints.shape)}")
-        if any(p >= j for j, p in enumerate(self.parents)):
-            raise ValueError("parents must list every parent before its children")
+            raise MotionDataError(
+                f"rest_joints must have shape ({n}, 3), got {tuple(self.rest_joints.shape)}"
+            )
+        if len(self.joint_names) != n:
+            raise MotionDataError(f"joint_names has {len(self.joint_names)} names for {n} joints")
+        if self.parents[0] >= 0 or any(not (0 <= p < j) for j, p in enumerate(self.parents) if j > 0):
+            raise MotionDataError(
+                f"parents must be -1 for the root and list every parent before its children, got {self.parents}"
+            )
         if not torch.isfinite(self.rest_joints).all():
-            raise ValueError("rest_joints contain NaN or inf")
+            raise MotionDataError("rest_joints contain NaN or inf")
 
     @classmethod
     def smpl_mean(cls) -> Skeleton:
@@ -139,7 +150,7 @@ class Skeleton:
     @classmethod
     def from_rest_joints(cls, rest_joints) -> Skeleton:
         """A skeleton with the SMPL topology and the given rest joints, shape (22, 3) in metres."""
-        return cls(torch.as_tensor(np.asarray(rest_joints, dtype=np.float64)))
+        return cls(torch.as_tensor(np.array(rest_joints, dtype=np.float64)))
 
     @property
     def num_joints(self) -> int:
@@ -147,6 +158,7 @@ class Skeleton:
 
     @property
     def offsets(self) -> torch.Tensor:
+        """Bone offsets ``rest_j - rest_parent(j)`` (row 0: the rest pelvis), shape=[22, 3] float64."""
         parent_pos = self.rest_joints[[max(p, 0) for p in self.parents]]
         off = self.rest_joints - parent_pos
         off[0] = self.rest_joints[0]
@@ -164,16 +176,20 @@ class Skeleton:
 def load_rest_joints(path: str | Path) -> Skeleton:
     """Read rest joints from an ``.npz`` with key ``J`` (SMPL/SMPL-H joint regressor output, metres).
 
-    The first 22 rows are used. Raises ``ValueError`` naming the file when the key or shape is wrong.
+    The first 22 rows are used. Raises :class:`~hmdlib.errors.MotionDataError` naming the file when it
+    cannot be read or the key or shape is wrong.
     """
     path = Path(path)
     try:
-        with np.load(path) as data:
-            if "J" not in data:
-                raise ValueError(f"{path}: no key 'J' (found {sorted(data.keys())})")
-            J = np.asarray(data["J"], dtype=np.float64)
-    except (OSError, EOFError) as exc:
-        raise ValueError(f"{path}: cannot read as .npz ({exc})") from exc
+        with np.load(path, allow_pickle=False) as data:
+            keys = sorted(data.keys())
+            J = np.asarray(data["J"], dtype=np.float64) if "J" in keys else None
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+        raise MotionDataError(f"{path}: cannot read as .npz ({exc})") from exc
+    if J is None:
+        raise MotionDataError(f"{path}: no key 'J' (found {keys})")
     if J.ndim != 2 or J.shape[0] < NUM_JOINTS or J.shape[1] != 3:
-        raise ValueError(f"{path}: 'J' must have shape (>=22, 3), got {J.shape}")
+        raise MotionDataError(f"{path}: 'J' must have shape (>=22, 3), got {J.shape}")
+    if not np.isfinite(J[:NUM_JOINTS]).all():
+        raise MotionDataError(f"{path}: 'J' contains NaN or inf")
     return Skeleton.from_rest_joints(J[:NUM_JOINTS])

@@ -1,0 +1,103 @@
+"""Throughput of batched FK and SO(3) log against naive references, measured in one run.
+
+    .venv/bin/python benchmarks/bench_geometry.py [--threads 2] [--repeats 5] [--round-time 0.03]
+
+FK: :func:`hmdlib.skeleton.forward_kinematics` against :func:`forward_kinematics_naive` (one 4x4 product
+per joint) and against the tree walked by depth level (the previous implementation, kept here for the
+comparison). SO(3) log: :func:`hmdlib.geometry.so3.log` against a per-element Python loop over scipy's
+``Rotation.from_matrix(R).as_rotvec()``. float32 inputs, CPU. Each figure is the median over repeated
+rounds of ``torch.utils.benchmark.Timer.timeit``, the candidates interleaved round by round. Total run
+time is about 20 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+
+import torch
+from scipy.spatial.transform import Rotation
+from torch.utils import benchmark
+
+from hmdlib.geometry import se3, so3
+from hmdlib.skeleton import Skeleton, forward_kinematics, forward_kinematics_naive
+
+BATCH_SIZES = (1, 256, 4096)
+
+
+def forward_kinematics_by_level(local_rotations: torch.Tensor, root_position: torch.Tensor) -> torch.Tensor:
+    """FK batched by tree depth (8 levels for SMPL-22), with 4x4 products and index gathers/scatters."""
+    skeleton = Skeleton.smpl_mean()
+    batch = local_rotations.shape[:-3]
+    offsets = skeleton.offsets.to(local_rotations).expand(*batch, -1, 3).clone()
+    offsets[..., 0, :] = root_position
+    local = se3.from_rotation_translation(local_rotations, offsets)
+    parents = torch.tensor([max(p, 0) for p in skeleton.parents])
+    out = local.clone()
+    for level in skeleton.levels[1:]:
+        idx = torch.tensor(level)
+        out[..., idx, :, :] = out[..., parents[idx], :, :] @ local[..., idx, :, :]
+    return out
+
+
+def log_naive(R: torch.Tensor) -> torch.Tensor:
+    """One rotation at a time through scipy (the per-element reference)."""
+    return torch.stack([torch.as_tensor(Rotation.from_matrix(r).as_rotvec()) for r in R.double().numpy()])
+
+
+def _interleaved_medians(fns, args, threads: int, repeats: int, round_time: float) -> list[float]:
+    """Median seconds per call of each function, timed in interleaved rounds.
+
+    Alternating the candidates round by round keeps a change in machine load from favouring one of them.
+    """
+    timers = [benchmark.Timer("fn(*args)", globals={"fn": f, "args": args}, num_threads=threads) for f in fns]
+    numbers = []
+    for t in timers:  # calls per round so that one round takes about round_time
+        once = t.timeit(1).median
+        numbers.append(max(1, int(round_time / max(once, 1e-7))))
+    samples: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for k, t in enumerate(timers):
+            samples[k].append(t.timeit(numbers[k]).median)
+    return [statistics.median(x) for x in samples]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved timing rounds per cell")
+    parser.add_argument("--round-time", type=float, default=0.03, help="seconds per round and function")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    gen = torch.Generator().manual_seed(0)
+    print(
+        f"torch {torch.__version__}, {platform.machine()}, {args.threads} threads, float32, "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; medians of {args.repeats} rounds"
+    )
+    print(f"{'what':<36}{'batch':>6}{'hmdlib /s':>12}{'reference /s':>14}{'ratio':>7}")
+
+    def row(what, B, t_lib, t_ref):
+        print(f"{what:<36}{B:>6}{B / t_lib:>12.3g}{B / t_ref:>14.3g}{t_ref / t_lib:>7.1f}")
+
+    timing = dict(threads=args.threads, repeats=args.repeats, round_time=args.round_time)
+    for B in BATCH_SIZES:
+        R = so3.exp(torch.randn(B, 22, 3, generator=gen))
+        root = torch.randn(B, 3, generator=gen)
+        ref = forward_kinematics_naive(R, root)
+        torch.testing.assert_close(forward_kinematics(R, root), ref, atol=1e-5, rtol=0)
+        torch.testing.assert_close(forward_kinematics_by_level(R, root), ref, atol=1e-5, rtol=0)
+        fns = [forward_kinematics, forward_kinematics_naive, forward_kinematics_by_level]
+        t_lib, t_naive, t_level = _interleaved_medians(fns, (R, root), **timing)
+        row("FK poses vs naive (4x4 per joint)", B, t_lib, t_naive)
+        row("FK poses vs by depth level", B, t_lib, t_level)
+    for B in BATCH_SIZES:
+        Rs = so3.exp(torch.randn(B, 3, generator=gen))
+        torch.testing.assert_close(so3.log(Rs).double(), log_naive(Rs), atol=1e-5, rtol=0)
+        t_lib, t_ref = _interleaved_medians([so3.log, log_naive], (Rs,), **timing)
+        row("SO(3) log vs scipy loop", B, t_lib, t_ref)
+
+
+if __name__ == "__main__":
+    main()
