@@ -15,3 +15,7 @@ class ConfigError(HmdError, ValueError):
 
 class CheckpointError(HmdError, ValueError):
     """A checkpoint cannot be loaded: missing, corrupt, or incompatible with the requested model."""
+
+
+class GeometryError(HmdError, ValueError):
+    """An argument to a geometry or skeleton function has the wrong shape or an invalid value."""
