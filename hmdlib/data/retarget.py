@@ -1,0 +1,466 @@
+"""Retarget BVH motion onto the SMPL-22 mean skeleton.
+
+Copying BVH rotations onto SMPL is wrong: the source rest poses are not T-poses and the local joint
+frames differ (Bandai bones run along their local x axis). Instead, for every frame t and SMPL joint j:
+
+1. BVH forward kinematics gives the source global rotation ``S_j(t)`` of j's *rotation source* joint and
+   the source positions ``p(t)`` of the joints j's bones run to.
+2. With the SMPL rest bone ``o_j`` (from j to its *primary child*) and the source bone direction
+   ``d_j(t) = normalise(p_child(t) - p_j(t))``, the SMPL global rotation is the two-vector alignment
+
+       G_j o_j  ||  d_j(t)                       (the bone direction is reproduced exactly)
+       G_j a_j  in the half-plane of d_j(t) and S_j(t) C_j a_j   (twist from the source)
+
+   where ``a_j`` is a fixed SMPL axis perpendicular to ``o_j`` and ``C_j`` is a constant calibration.
+3. Joints without a primary child in SMPL-22 (head, wrists, feet) take ``G_j = S_j(t) C_j``: their
+   orientation equals the source's up to the constant ``C_j``.
+4. ``local = global_to_local_rotations(G)``; the root position is the SMPL-shaped pelvis point that moves
+   rigidly with the source root (:func:`_pelvis_offset`), in metres.
+
+Branching joints (pelvis, spine3) instead take the weighted Wahba (Kabsch) fit to all their bones.
+
+Calibration ``C_j = S_j(ref)^T G_j(ref)``, computed once per skeleton (not per clip) from a reference
+pose in which the SMPL pose ``G(ref)`` follows the source bones with the least twist (pelvis: Wahba fit
+to its three bones; others: minimal rotation of the parent's frame onto the source bone). The reference
+is the BVH rest pose where that is a standing T-pose (CMU); Bandai's rest pose has every bone along +x,
+so its map carries a fixed axis-aligned standing pose (:data:`SkeletonMap.reference_pose`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from hmdlib.data.bvh import BvhData, bvh_forward_kinematics, bvh_pose_forward_kinematics
+from hmdlib.data.motion import MotionSequence, Provenance
+from hmdlib.errors import MotionDataError
+from hmdlib.geometry import so3
+from hmdlib.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, Skeleton, global_to_local_rotations
+
+__all__ = [
+    "SkeletonMap",
+    "SKELETON_MAPS",
+    "SKELETON_FAMILIES",
+    "detect_skeleton_map",
+    "retarget_bvh",
+    "retarget_global_rotations",
+    "bone_direction_errors",
+    "BANDAI_LICENCE",
+    "CMU_LICENCE",
+]
+
+BANDAI_LICENCE = "CC BY-NC 4.0"
+CMU_LICENCE = "CMU mocap (free for research and commercial use, acknowledge mocap.cs.cmu.edu)"
+
+# Primary child of each SMPL joint: the bone that fixes its direction (None: orientation only).
+PRIMARY_CHILD: tuple[int | None, ...] = (
+    3, 4, 5, 6, 7, 8, 9, 10, 11, 12, None, None, 15, 16, 17, None, 18, 19, 20, 21, None, None,
+)  # fmt: skip
+
+
+# Branching joints fit all their bones at once (weights: the spine and neck count more than the collars,
+# whose rest directions differ most between skeletons).
+BRANCH_WEIGHTS: dict[int, dict[int, float]] = {0: {1: 1.0, 2: 1.0, 3: 1.0}, 9: {12: 2.0, 13: 1.0, 14: 1.0}}
+
+
+def _valid_bone(positions: np.ndarray, j: int, c: int) -> bool:
+    return bool(np.linalg.norm(positions[:, c] - positions[:, j], axis=-1).min() > 1e-4)
+
+
+@dataclass(frozen=True)
+class SkeletonMap:
+    """How one source skeleton maps onto SMPL-22.
+
+    rotation_source[j]: source joint whose global rotation drives SMPL joint j (twist / orientation).
+    position_source[j]: source joints whose mean position stands for SMPL joint j (two names give a
+    virtual joint between them, for SMPL's spine2 on Bandai).
+    scale: metres per file unit. dataset, licence: provenance tags.
+    reference_pose: (joint name, intrinsic ZXY Euler angles in degrees) local rotations that put the
+    source skeleton into a standing pose (joints not listed keep the BVH rest rotation, identity); the
+    calibration is computed from it once per skeleton.
+    """
+
+    name: str
+    rotation_source: tuple[str, ...]
+    position_source: tuple[tuple[str, ...], ...]
+    scale: float
+    dataset: str
+    licence: str
+    reference_pose: tuple[tuple[str, tuple[float, float, float]], ...] = ()
+
+    def required_joints(self) -> set[str]:
+        return set(self.rotation_source) | {n for names in self.position_source for n in names}
+
+
+def _map(name, pairs, scale, dataset, licence, positions=None, reference_pose=()):
+    rot = tuple(pairs[j] for j in JOINT_NAMES)
+    pos = tuple(tuple((positions or {}).get(j, (pairs[j],))) for j in JOINT_NAMES)
+    return SkeletonMap(name, rot, pos, scale, dataset, licence, tuple(reference_pose))
+
+
+def _sided(base: dict[str, str], left: dict[str, str], right: dict[str, str]) -> dict[str, str]:
+    out = dict(base)
+    out.update({f"left_{k}": v for k, v in left.items()})
+    out.update({f"right_{k}": v for k, v in right.items()})
+    return out
+
+
+_BANDAI = _sided(
+    {
+        "pelvis": "Hips",
+        "spine1": "Spine",
+        "spine2": "Spine",
+        "spine3": "Chest",
+        "neck": "Neck",
+        "head": "Head",
+    },
+    *(
+        {
+            "hip": f"UpperLeg_{s}",
+            "knee": f"LowerLeg_{s}",
+            "ankle": f"Foot_{s}",
+            "foot": f"Toes_{s}",
+            "collar": f"Shoulder_{s}",
+            "shoulder": f"UpperArm_{s}",
+            "elbow": f"LowerArm_{s}",
+            "wrist": f"Hand_{s}",
+        }  # fmt: skip
+        for s in "LR"
+    ),
+)
+_CMU = _sided(
+    {
+        "pelvis": "Hips",
+        "spine1": "LowerBack",
+        "spine2": "Spine",
+        "spine3": "Spine1",
+        "neck": "Neck1",
+        "head": "Head",
+    },
+    *(
+        {
+            "hip": f"{s}UpLeg",
+            "knee": f"{s}Leg",
+            "ankle": f"{s}Foot",
+            "foot": f"{s}ToeBase",
+            "collar": f"{s}Shoulder",
+            "shoulder": f"{s}Arm",
+            "elbow": f"{s}ForeArm",
+            "wrist": f"{s}Hand",
+        }  # fmt: skip
+        for s in ("Left", "Right")
+    ),
+)
+_CMU_3DSMAX = _sided(
+    {
+        "pelvis": "Hips",
+        "spine1": "lowerback",
+        "spine2": "Chest",
+        "spine3": "Chest2",
+        "neck": "Neck",
+        "head": "Head",
+    },
+    *(
+        {
+            "hip": f"{s}Hip",
+            "knee": f"{s}Knee",
+            "ankle": f"{s}Ankle",
+            "foot": f"{s}Toe",
+            "collar": f"{s}Collar",
+            "shoulder": f"{s}Shoulder",
+            "elbow": f"{s}Elbow",
+            "wrist": f"{s}Wrist",
+        }  # fmt: skip
+        for s in ("Left", "Right")
+    ),
+)
+_CMU_SCALE = 0.0254 / 0.45  # the ASF length unit: 1/0.45 inch, 0.05644 m
+
+# Bandai's BVH rest pose has every bone along +x. Its standing reference: for each joint, the
+# axis-aligned rotation (multiple of 90 deg) nearest to its first-frame local rotation, taken as the most
+# common one over all 524 clips of datasets 1 and 2 (363-524 votes per joint); arms left horizontal
+# (identity) so the reference is a T-pose like SMPL's rest.
+_BANDAI_REFERENCE = (
+    ("Hips", (90, 0, 0)), ("Spine", (0, 90, 0)),
+    ("Shoulder_L", (-90, 0, -90)), ("Shoulder_R", (90, 0, -90)),
+    ("UpperLeg_L", (180, 0, 0)), ("UpperLeg_R", (-180, 0, 180)),
+    ("Foot_L", (0, 0, -90)), ("Foot_R", (0, 0, -90)),
+)  # fmt: skip
+
+SKELETON_MAPS: dict[str, SkeletonMap] = {
+    # Bandai has no joint between Spine and Chest: spine2 sits midway on that bone.
+    "bandai": _map(
+        "bandai", _BANDAI, 0.01, "bandai", BANDAI_LICENCE, {"spine2": ("Spine", "Chest")}, _BANDAI_REFERENCE
+    ),
+    # CMU's rest pose is a standing pose; its LowerBack sits on Hips (zero-length bone), so spine1 sits
+    # midway between Hips and Spine.
+    "cmu": _map("cmu", _CMU, _CMU_SCALE, "cmu", CMU_LICENCE, {"spine1": ("Hips", "Spine")}),
+    "cmu_3dsmax": _map(
+        "cmu_3dsmax", _CMU_3DSMAX, _CMU_SCALE, "cmu", CMU_LICENCE, {"spine1": ("Hips", "Chest")}
+    ),
+}
+
+
+SKELETON_FAMILIES: dict[str, tuple[str, ...]] = {
+    **{k: (k,) for k in SKELETON_MAPS},
+    "cmu": ("cmu", "cmu_3dsmax"),  # CMU clips come with either naming (131_01 uses 3ds Max names)
+}
+"""Values accepted by ``skeleton_map``: each names the maps it may pick from."""
+
+
+def detect_skeleton_map(data: BvhData, candidates: tuple[str, ...] | None = None) -> SkeletonMap:
+    """The first map (of ``candidates``, default all) whose joint names all occur in the file.
+
+    Raises :class:`MotionDataError` naming the file, the closest map and its missing joints otherwise.
+    """
+    names = set(data.skeleton.names)
+    maps = [SKELETON_MAPS[k] for k in (candidates or tuple(SKELETON_MAPS))]
+    for m in maps:
+        if m.required_joints() <= names:
+            return m
+    closest = min(maps, key=lambda m: len(m.required_joints() - names))
+    missing = sorted(closest.required_joints() - names)
+    raise MotionDataError(
+        f"{data.path}: unknown skeleton: no joint map fits (closest {closest.name!r} lacks {missing[:6]}"
+        f"{' ...' if len(missing) > 6 else ''}); known maps: {', '.join(m.name for m in maps)}"
+    )
+
+
+# --- small batched rotation helpers (numpy, float64) -------------------------------------------------
+
+
+def _normalise(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), eps)
+
+
+def _frame(primary: np.ndarray, secondary: np.ndarray) -> np.ndarray:
+    """Orthonormal frame (columns) [e1, e2, e1 x e2] with e1 = primary, e2 from secondary. [...,3] -> [...,3,3]"""
+    e1 = _normalise(primary)
+    e2 = _normalise(secondary - (secondary * e1).sum(-1, keepdims=True) * e1)
+    return np.stack([e1, e2, np.cross(e1, e2)], -1)
+
+
+def _two_vector(o: np.ndarray, a: np.ndarray, d: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotation G with G o || d exactly and G a in the half-plane of (d, v). Shapes broadcast, [..., 3]."""
+    return _frame(d, v) @ np.swapaxes(
+        _frame(np.broadcast_to(o, d.shape), np.broadcast_to(a, d.shape)), -1, -2
+    )
+
+
+def _minimal_rotation(u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Smallest rotation taking direction u to direction w, [..., 3] -> [..., 3, 3] (u = -w: about any normal)."""
+    u, w = _normalise(u), _normalise(w)
+    axis = np.cross(u, w)
+    c = (u * w).sum(-1)
+    s = np.linalg.norm(axis, axis=-1)
+    # antiparallel: rotate by pi about a normal of u
+    fallback = np.cross(u, np.where(np.abs(u[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
+    axis = np.where((s < 1e-9)[..., None], fallback, axis)
+    axis = _normalise(axis)
+    angle = np.arctan2(s, c)
+    K = np.zeros((*axis.shape[:-1], 3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -axis[..., 2], axis[..., 1], -axis[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    return np.eye(3) + np.sin(angle)[..., None, None] * K + (1 - np.cos(angle))[..., None, None] * (K @ K)
+
+
+def _wahba(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Rotation R minimising sum |R src_k - dst_k|^2 (Kabsch). src: [K, 3], dst: [..., K, 3] -> [..., 3, 3]"""
+    M = np.swapaxes(dst, -1, -2) @ src  # [..., 3, 3]
+    U, _, Vt = np.linalg.svd(M)
+    D = np.ones(U.shape[:-1])
+    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt
+
+
+def _perpendicular_axis(o: np.ndarray) -> np.ndarray:
+    """A fixed unit axis perpendicular to o: the coordinate axis least aligned with it, orthogonalised."""
+    e = np.eye(3)[np.argmin(np.abs(_normalise(o)))]
+    return _normalise(e - (e @ _normalise(o)) * _normalise(o))
+
+
+# --- the retargeting ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Source:
+    rotations: np.ndarray  # [T, 22, 3, 3] global rotation of each SMPL joint's rotation source
+    positions: np.ndarray  # [T, 22, 3] source position standing for each SMPL joint (metres)
+
+
+def _gather(data: BvhData, smap: SkeletonMap, motion: np.ndarray | None = None) -> _Source:
+    d = data if motion is None else BvhData(data.path, data.skeleton, motion, data.frame_time)
+    R, p = bvh_forward_kinematics(d, smap.scale)
+    idx = data.skeleton.index
+    rot = R[:, [idx(n) for n in smap.rotation_source]]
+    pos = np.stack([p[:, [idx(n) for n in names]].mean(1) for names in smap.position_source], 1)
+    return _Source(rot, pos)
+
+
+def _pelvis_offset(ref: _Source, skeleton: Skeleton) -> np.ndarray:
+    """Constant offset c (source pelvis frame, metres) of the SMPL-shaped pelvis from the source pelvis.
+
+    Source skeletons put their root anywhere near the hips (Bandai: 2 cm above the hip joints; SMPL:
+    9 cm), so the pelvis->hip bones could not follow the source with any pelvis rotation. The SMPL pelvis
+    is placed where SMPL's rest shape puts it relative to the source hip joints and spine, scaled by the
+    hip width; it moves rigidly with the source pelvis: ``p_pelvis(t) = p_root(t) + S_0(t) c``.
+    """
+    rest = skeleton.rest_joints.numpy()
+    pos = ref.positions[0]
+    hip_mid, smpl_mid = pos[[1, 2]].mean(0), rest[[1, 2]].mean(0)
+    lateral = _normalise(pos[1] - pos[2])
+    frame_src = _frame(lateral, pos[3] - hip_mid)
+    frame_smpl = _frame(rest[1] - rest[2], rest[3] - smpl_mid)
+    scale = np.linalg.norm(pos[1] - pos[2]) / np.linalg.norm(rest[1] - rest[2])
+    target = hip_mid + scale * frame_src @ frame_smpl.T @ (rest[0] - smpl_mid)
+    return ref.rotations[0, 0].T @ (target - pos[0])
+
+
+def _with_pelvis(src: _Source, offset: np.ndarray) -> _Source:
+    pos = src.positions.copy()
+    pos[:, 0] = pos[:, 0] + src.rotations[:, 0] @ offset
+    return _Source(src.rotations, pos)
+
+
+def _bones(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Source bone vectors [T, 22, 3] along each SMPL joint's primary child, and a validity mask [22]."""
+    child = np.array([c if c is not None else j for j, c in enumerate(PRIMARY_CHILD)])
+    vec = positions[:, child] - positions
+    valid = np.linalg.norm(vec, axis=-1).min(0) > 1e-4  # zero-length bones fix no direction
+    return vec, valid & np.array([c is not None for c in PRIMARY_CHILD])
+
+
+def _reference_pose(src: _Source, skeleton: Skeleton) -> np.ndarray:
+    """SMPL global rotations [22, 3, 3] that follow the (single-frame) source bones with least twist."""
+    rest = skeleton.rest_joints.numpy()
+    pos = src.positions[0]
+    G = np.zeros((NUM_JOINTS, 3, 3))
+    kids = [c for c, p in enumerate(PARENTS) if p == 0]
+    src_dirs = _normalise(pos[kids] - pos[0])
+    G[0] = _wahba(_normalise(rest[kids] - rest[0]), src_dirs)
+    vec, valid = _bones(src.positions[:1])
+    for j in range(1, NUM_JOINTS):
+        G[j] = G[PARENTS[j]]
+        c = PRIMARY_CHILD[j]
+        if c is not None and valid[j]:
+            G[j] = _minimal_rotation(G[j] @ (rest[c] - rest[j]), vec[0, j]) @ G[j]
+    return G
+
+
+def calibrate(data: BvhData, smap: SkeletonMap, skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+    """Per-skeleton calibration from the map's reference pose (it depends on the skeleton, not the clip).
+
+    -> (rotations C_j [22, 3, 3] with ``G_j(ref) = S_j(ref) C_j``, pelvis offset [3], see :func:`_pelvis_offset`)
+    """
+    local = {
+        name: so3.euler_to_matrix("ZXY", torch.tensor(angles, dtype=torch.float64), degrees=True).numpy()
+        for name, angles in smap.reference_pose
+    }
+    R, p = bvh_pose_forward_kinematics(data.skeleton, local, smap.scale)
+    idx = data.skeleton.index
+    ref = _Source(
+        R[None, [idx(n) for n in smap.rotation_source]],
+        np.stack([p[[idx(n) for n in names]].mean(0) for names in smap.position_source])[None],
+    )
+    offset = _pelvis_offset(ref, skeleton)
+    ref = _with_pelvis(ref, offset)
+    G = _reference_pose(ref, skeleton)
+    return np.swapaxes(ref.rotations[0], -1, -2) @ G, offset
+
+
+def retarget_global_rotations(
+    source_rotations: np.ndarray,
+    source_positions: np.ndarray,
+    calibration: np.ndarray,
+    skeleton: Skeleton | None = None,
+) -> np.ndarray:
+    """SMPL global rotations from source rotations and positions (module docstring, steps 2-3).
+
+    source_rotations: shape=[T, 22, 3, 3] (global rotation of each SMPL joint's source joint);
+    source_positions: shape=[T, 22, 3]; calibration: shape=[22, 3, 3] -> shape=[T, 22, 3, 3]
+    """
+    skeleton = skeleton or Skeleton.smpl_mean()
+    rest = skeleton.rest_joints.numpy()
+    vec, valid = _bones(source_positions)
+    G = source_rotations @ calibration  # orientation-only joints keep S_j C_j
+    for j in range(NUM_JOINTS):
+        c = PRIMARY_CHILD[j]
+        if c is None or not valid[j]:
+            continue
+        kids = [k for k in BRANCH_WEIGHTS.get(j, {}) if _valid_bone(source_positions, j, k)]
+        if len(kids) >= 2:  # branching joint: weighted Wahba fit to all of its bones
+            w = np.array([BRANCH_WEIGHTS[j][k] for k in kids])[:, None]
+            o = _normalise(rest[kids] - rest[j]) * w
+            G[:, j] = _wahba(o, _normalise(source_positions[:, kids] - source_positions[:, j, None]))
+            continue
+        o = rest[c] - rest[j]
+        a = _perpendicular_axis(o)
+        G[:, j] = _two_vector(o, a, vec[:, j], G[:, j] @ a)
+    return G
+
+
+def bone_direction_errors(
+    sequence: MotionSequence, source_positions: np.ndarray, degrees: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """Angle between every retargeted SMPL bone and the source bone it follows.
+
+    Bones: each SMPL parent->child pair whose two joints have distinct source positions.
+    source_positions: shape=[T, 22, 3] -> (angles shape=[T, B], child joint index of each bone shape=[B])
+    """
+    joints = sequence.joint_positions().double().numpy()
+    children = [c for c in range(1, NUM_JOINTS)]
+    par = [PARENTS[c] for c in children]
+    src = source_positions[:, children] - source_positions[:, par]
+    keep = np.linalg.norm(src, axis=-1).min(0) > 1e-4
+    children = np.array(children)[keep]
+    par = np.array(par)[keep]
+    src = _normalise(src[:, keep])
+    out = _normalise(joints[:, children] - joints[:, par])
+    ang = np.arccos(np.clip((src * out).sum(-1), -1.0, 1.0))
+    return (np.degrees(ang) if degrees else ang), children
+
+
+def retarget_bvh(
+    data: BvhData,
+    skeleton_map: str | SkeletonMap = "auto",
+    skeleton: Skeleton | None = None,
+    return_source: bool = False,
+):
+    """A parsed BVH as a :class:`MotionSequence` on SMPL-22 (see the module docstring).
+
+    skeleton_map: ``"auto"``, a key of :data:`SKELETON_MAPS` or a :class:`SkeletonMap`.
+    return_source: also return the source positions [T, 22, 3] (metres) the bones were fitted to.
+    """
+    skeleton = skeleton or Skeleton.smpl_mean()
+    if isinstance(skeleton_map, SkeletonMap):
+        smap = skeleton_map
+    elif skeleton_map == "auto":
+        smap = detect_skeleton_map(data)
+    elif skeleton_map in SKELETON_FAMILIES:
+        smap = detect_skeleton_map(data, SKELETON_FAMILIES[skeleton_map])
+    else:
+        raise MotionDataError(
+            f"{data.path}: unknown skeleton_map {skeleton_map!r}; use 'auto' or one of {', '.join(SKELETON_FAMILIES)}"
+        )
+    C, offset = calibrate(data, smap, skeleton)
+    src = _with_pelvis(_gather(data, smap), offset)
+    G = retarget_global_rotations(src.rotations, src.positions, C, skeleton)
+    local = global_to_local_rotations(torch.from_numpy(G), skeleton).float()
+    seq = MotionSequence(
+        name=_stem(data.path),
+        local_rotations=local.contiguous(),
+        root_position=torch.from_numpy(src.positions[:, 0]).float(),
+        fps=data.fps,
+        provenance=Provenance(
+            source=data.path, dataset=smap.dataset, licence=smap.licence, source_fps=data.fps
+        ),
+        skeleton=skeleton,
+    )
+    return (seq, src.positions) if return_source else seq
+
+
+def _stem(path: str) -> str:
+    name = path.replace("\\", "/").rsplit("/", 1)[-1]
+    return name[:-4] if name.lower().endswith(".bvh") else name
