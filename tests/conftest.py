@@ -8,6 +8,9 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# Tests use small tensors: one thread avoids oversubscribing the 2 shared cores (3-20x faster there).
+torch.set_num_threads(1)
+
 
 def shared_data_dir() -> Path:
     return Path(os.environ.get("HMD_SHARED_DATA", ROOT.parent / "shared" / "data"))
