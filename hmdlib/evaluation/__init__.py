@@ -1,1 +1,33 @@
 """Evaluation: the paper's metrics (Eqs. 8-12), the field's metrics, baselines, realism of motion."""
+
+from hmdlib.evaluation.baselines import (
+    BASELINES,
+    Baseline,
+    MeanPoseBaseline,
+    MLPRegressorBaseline,
+    NearestNeighbourBaseline,
+    build_baseline,
+    chordal_mean,
+)
+from hmdlib.evaluation.metrics import (
+    METRIC_DESCRIPTIONS,
+    evaluate_poses,
+    finite_difference,
+    format_metrics_table,
+    per_joint_errors,
+)
+
+__all__ = [
+    "BASELINES",
+    "Baseline",
+    "MeanPoseBaseline",
+    "MLPRegressorBaseline",
+    "NearestNeighbourBaseline",
+    "build_baseline",
+    "chordal_mean",
+    "METRIC_DESCRIPTIONS",
+    "evaluate_poses",
+    "finite_difference",
+    "format_metrics_table",
+    "per_joint_errors",
+]
