@@ -1,0 +1,89 @@
+"""``hmd train``: train one of the five models from a TOML config, with ``--set key=value`` overrides.
+
+    hmd train --config configs/model1.toml --set beta=0.1 --set latent_dim=30 --run-dir runs/model1
+
+Writes ``<run-dir>/checkpoint.pt`` after every epoch and continues an interrupted run of the same config
+and data. Prints a one-line summary per epoch and the final validation metrics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from hmdlib.errors import ConfigError
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train a model (settings 0-4 of the paper)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--config", type=Path, default=None, help="TOML file of RunConfig fields (default: the defaults)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field (TOML value syntax); repeatable",
+    )
+    p.add_argument(
+        "--run-dir", type=Path, default=None, help="where the checkpoint goes (default: runs/<name>)"
+    )
+    p.add_argument(
+        "--cache-dir", type=Path, default=None, help="data cache (default: $HMD_CACHE_DIR or ~/.cache/hmdlib)"
+    )
+    p.add_argument("--restart", action="store_true", help="ignore and overwrite an existing checkpoint")
+    p.add_argument("--progress", action="store_true", help="show tqdm progress bars on stderr")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
+    p.set_defaults(func=run)
+
+
+def prepare_data(config, cache_dir=None, progress: bool = False):
+    """The ``PreparedData`` a config names (synthetic or real), cached."""
+    from hmdlib.data.datasets import prepare_real, prepare_synthetic
+
+    if config.data_source == "synthetic":
+        return prepare_synthetic(config.data_minutes, config.data_seed, config.frame, cache_dir, progress)
+    if config.data_source == "real":
+        return prepare_real(
+            list(config.data_paths), frame=config.frame, cache_dir=cache_dir, progress=progress
+        )
+    raise ConfigError(f"data_source: unknown source {config.data_source!r}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from hmdlib.training import load_config, train
+
+    config = load_config(args.config, args.overrides)
+    if args.print_config:
+        print(json.dumps(config.to_dict(), indent=2))
+        return 0
+    run_dir = args.run_dir or Path("runs") / config.name
+    data = prepare_data(config, args.cache_dir, args.progress)
+
+    def report(epoch: int, entry: dict) -> None:
+        print(
+            f"epoch {epoch:4d}  train loss {entry['train_loss']:10.2f}  val loss {entry['val_loss']:10.2f}  "
+            f"val kl {entry['val_kl']:7.2f}  val pos {100 * entry['val_position_error']:6.2f} cm  "
+            f"val ang {entry['val_angle_error']:.3f} rad",
+            flush=True,
+        )
+
+    result = train(config, data, run_dir, progress=args.progress, resume=not args.restart, callbacks=[report])
+    how = (
+        "loaded (already finished)"
+        if result.loaded
+        else ("resumed and finished" if result.resumed else "finished")
+    )
+    scalars = {k: round(v, 5) for k, v in result.metrics.items() if isinstance(v, float)}
+    print(f"{config.name}: {how}; checkpoint {result.checkpoint_path}", file=sys.stdout)
+    print(json.dumps(scalars, indent=2))
+    return 0

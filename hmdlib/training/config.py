@@ -1,0 +1,264 @@
+"""One configuration type for any training run: :class:`RunConfig`, read from TOML, overridable from the CLI.
+
+A TOML file holds the fields of :class:`RunConfig` as flat top-level keys (see ``configs/``)::
+
+    setting = 1
+    latent_dim = 30
+    beta = 0.01
+
+Unknown keys, values of the wrong type and out-of-range values raise :class:`hmdlib.errors.ConfigError`
+naming the file (or ``--set``) and the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+from hmdlib.errors import ConfigError
+
+__all__ = ["RunConfig", "SETTINGS", "load_config", "parse_override", "PAPER_GRID"]
+
+SETTINGS = {
+    0: "full body at t -> full body at t (decoder pre-training)",
+    1: "head + hands at t -> full body at t",
+    2: "head + hands over t-15..t -> full body at t",
+    3: "as 1, with model 0's decoder frozen",
+    4: "as 2, with model 0's decoder frozen",
+}
+"""The five settings of Section 4."""
+
+PAPER_GRID = {"latent_dim": (15, 30, 60), "num_blocks": (3, 6), "beta": (1e-4, 0.01, 0.1, 1.0, 5.0)}
+"""The hyperparameter grid of Section 5.2."""
+
+_ACTIVATIONS = ("relu", "elu", "silu", "gelu")
+_NORMALIZATIONS = ("none", "layer")
+_FRAMES = ("pelvis", "headset")
+_SOURCES = ("synthetic", "real")
+_DEVICES_PREFIX = ("auto", "cpu", "cuda", "mps")
+
+# fields that change where/how a run executes, not what it computes
+RUNTIME_FIELDS = ("device",)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that defines a training run of one of the five models.
+
+    Model (Section 5.2): ``setting`` in {0..4} (Section 4), ``latent_dim`` d, ``num_blocks`` n (the same in
+    encoder and decoder), ``hidden_dim`` (256 in the paper), ``sequence_channels`` (channels of the sequence
+    encoder's convolutions), ``history`` (T = 16 frames for settings 2 and 4), ``activation``,
+    ``normalization``, ``predict_root_translation`` (3 extra decoder outputs, see docs/models.md),
+    ``frame_step`` (per-frame models train on every k-th frame of each window, ending at the last: with
+    the data's window stride of 4, k = 4 sees every frame about once per epoch instead of 4 times).
+
+    Objective (Eq. 7): ``beta``, ``num_samples`` S, ``sigma_translation`` s1 (m), ``sigma_rotation`` s2 (rad).
+
+    Optimisation: ``lr``, ``batch_size``, ``max_epochs``, ``patience`` (epochs without a better validation
+    loss before stopping; 0 disables early stopping), ``weight_decay``, ``grad_clip_norm`` (0 = off),
+    ``seed``.
+
+    Data: ``data_source`` ("synthetic" or "real"), ``data_minutes`` and ``data_seed`` (synthetic),
+    ``data_paths`` (real), ``frame`` ("pelvis" or "headset").
+
+    ``decoder_checkpoint``: a setting-0 checkpoint whose decoder settings 3 and 4 load and freeze.
+    ``device``: "auto" (CUDA when present, else CPU), "cpu", "cuda", "cuda:1", ...
+    """
+
+    name: str = "run"
+    setting: int = 1
+    latent_dim: int = 30
+    num_blocks: int = 3
+    hidden_dim: int = 256
+    sequence_channels: int = 128
+    history: int = 16
+    frame_step: int = 4
+    activation: str = "elu"
+    normalization: str = "layer"
+    predict_root_translation: bool = True
+    beta: float = 0.01
+    num_samples: int = 1
+    sigma_translation: float = 0.02
+    sigma_rotation: float = 0.1
+    lr: float = 1e-3
+    batch_size: int = 256
+    max_epochs: int = 100
+    patience: int = 10
+    weight_decay: float = 0.0
+    grad_clip_norm: float = 0.0
+    seed: int = 0
+    data_source: str = "synthetic"
+    data_minutes: float = 30.0
+    data_seed: int = 0
+    data_paths: tuple[str, ...] = field(default_factory=tuple)
+    frame: str = "pelvis"
+    decoder_checkpoint: str = ""
+    device: str = "auto"
+
+    def __post_init__(self):
+        self._validate("RunConfig")
+
+    # ---- validation -------------------------------------------------------------------------------------
+    def _validate(self, origin: str) -> None:
+        def bad(name: str, why: str) -> ConfigError:
+            return ConfigError(f"{origin}: field {name!r} = {getattr(self, name)!r}: {why}")
+
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            kind = _field_kind(f)
+            if kind is bool and not isinstance(value, bool):
+                raise bad(f.name, "expected true or false")
+            if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
+                raise bad(f.name, "expected an integer")
+            if kind is float and (isinstance(value, bool) or not isinstance(value, (int, float))):
+                raise bad(f.name, "expected a number")
+            if kind is float and not math.isfinite(float(value)):
+                raise bad(f.name, "expected a finite number")
+            if kind is str and not isinstance(value, str):
+                raise bad(f.name, "expected a string")
+            if kind is tuple and not (
+                isinstance(value, (tuple, list)) and all(isinstance(v, str) for v in value)
+            ):
+                raise bad(f.name, "expected a list of strings")
+        if self.setting not in SETTINGS:
+            raise bad("setting", f"must be one of {sorted(SETTINGS)}")
+        for name in (
+            "latent_dim",
+            "hidden_dim",
+            "sequence_channels",
+            "batch_size",
+            "num_samples",
+            "frame_step",
+        ):
+            if getattr(self, name) < 1:
+                raise bad(name, "must be >= 1")
+        for name in ("num_blocks", "max_epochs", "patience"):
+            if getattr(self, name) < 0:
+                raise bad(name, "must be >= 0")
+        if self.history < 2:
+            raise bad("history", "must be >= 2")
+        for name in ("lr", "sigma_translation", "sigma_rotation", "data_minutes"):
+            if getattr(self, name) <= 0:
+                raise bad(name, "must be > 0")
+        for name in ("beta", "weight_decay", "grad_clip_norm"):
+            if getattr(self, name) < 0:
+                raise bad(name, "must be >= 0")
+        if self.activation not in _ACTIVATIONS:
+            raise bad("activation", f"must be one of {_ACTIVATIONS}")
+        if self.normalization not in _NORMALIZATIONS:
+            raise bad("normalization", f"must be one of {_NORMALIZATIONS}")
+        if self.frame not in _FRAMES:
+            raise bad("frame", f"must be one of {_FRAMES}")
+        if self.data_source not in _SOURCES:
+            raise bad("data_source", f"must be one of {_SOURCES}")
+        if self.data_source == "real" and not self.data_paths:
+            raise bad("data_paths", 'data_source = "real" needs at least one path')
+        if not self.device.startswith(_DEVICES_PREFIX):
+            raise bad("device", f"must start with one of {_DEVICES_PREFIX}")
+
+    # ---- properties of the setting ----------------------------------------------------------------------
+    @property
+    def is_sequence_model(self) -> bool:
+        """Settings 2 and 4 encode a history of ``history`` frames."""
+        return self.setting in (2, 4)
+
+    @property
+    def has_frozen_decoder(self) -> bool:
+        """Settings 3 and 4 reuse model 0's decoder, frozen."""
+        return self.setting in (3, 4)
+
+    # ---- (de)serialisation ------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of all fields (tuples as lists), JSON- and TOML-friendly."""
+        out = dataclasses.asdict(self)
+        out["data_paths"] = list(self.data_paths)
+        return out
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], origin: str = "RunConfig") -> RunConfig:
+        """Build from a dict; unknown keys raise ConfigError naming ``origin``."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"{origin}: unknown field(s) {unknown}; known fields: {sorted(known)}")
+        values = dict(values)
+        if "data_paths" in values and isinstance(values["data_paths"], list):
+            values["data_paths"] = tuple(values["data_paths"])
+        for f in dataclasses.fields(cls):  # TOML writes 1 for 1.0; accept ints for float fields
+            if f.name in values and _field_kind(f) is float and type(values[f.name]) is int:
+                values[f.name] = float(values[f.name])
+        obj = cls.__new__(cls)
+        for f in dataclasses.fields(cls):
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            object.__setattr__(obj, f.name, values.get(f.name, default))
+        obj._validate(origin)
+        return obj
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> RunConfig:
+        """Read a TOML file of flat ``key = value`` fields. Raises ConfigError naming the file."""
+        path = Path(path)
+        try:
+            with path.open("rb") as fh:
+                values = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ConfigError(f"config file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+        nested = [k for k, v in values.items() if isinstance(v, dict)]
+        if nested:
+            raise ConfigError(f"config file {path}: tables {nested} are not supported; use flat keys")
+        return cls.from_dict(values, origin=f"config file {path}")
+
+    def with_overrides(self, overrides: list[str] | dict[str, Any], origin: str = "--set") -> RunConfig:
+        """A copy with fields replaced: ``["beta=0.1", "latent_dim=30"]`` (values in TOML syntax) or a dict."""
+        if not isinstance(overrides, dict):
+            overrides = dict(parse_override(item) for item in overrides)
+        return RunConfig.from_dict({**self.to_dict(), **overrides}, origin=origin)
+
+    def replace(self, **changes: Any) -> RunConfig:
+        """``dataclasses.replace`` with validation."""
+        return self.with_overrides(changes, origin="RunConfig.replace")
+
+    def identity_hash(self) -> str:
+        """SHA-256 of the fields that define what is computed (all but :data:`RUNTIME_FIELDS`)."""
+        values = {k: v for k, v in self.to_dict().items() if k not in RUNTIME_FIELDS}
+        return hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()
+
+
+def _field_kind(f: dataclasses.Field) -> type:
+    t = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    if t.startswith("tuple"):
+        return tuple
+    return {"int": int, "float": float, "str": str, "bool": bool}[t]
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """``"key=value"`` -> ``(key, value)``; the value is read as TOML (``0.1``, ``true``, ``"x"``, ``[..]``),
+    falling back to a bare string (``frame=headset``)."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected key=value")
+    key, raw = (s.strip() for s in item.split("=", 1))
+    if not key:
+        raise ConfigError(f"--set {item!r}: empty key")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> RunConfig:
+    """The defaults, updated by the TOML file at ``path`` (if any), then by ``overrides`` (``key=value``)."""
+    config = RunConfig.from_toml(path) if path is not None else RunConfig()
+    return config.with_overrides(overrides or [])

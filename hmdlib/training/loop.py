@@ -1,0 +1,406 @@
+"""The training loop: Adam on the beta-VAE objective (Eq. 7), validation, early stopping, checkpoints.
+
+Determinism: the model is initialised from ``torch.Generator().manual_seed(seed)``, the training windows
+are shuffled by a generator seeded with ``seed + 1``, the reparameterisation noise comes from a generator
+seeded with ``seed + 2``, and validation uses a fresh generator seeded with ``seed + 3`` every epoch
+(common random numbers, so epochs compare without sampling noise). The global RNG is never seeded.
+An interrupted run, resumed from its checkpoint, reproduces the uninterrupted run exactly (on the same
+device and torch build): the checkpoint stores the latest weights, the optimiser and both generators.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from hmdlib.errors import CheckpointError
+from hmdlib.models.vae import HmdVAE, build_model
+from hmdlib.objective.elbo import elbo_terms, iwae_bound
+from hmdlib.training.checkpoint import (
+    CHECKPOINT_FORMAT,
+    code_version,
+    file_sha256,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
+from hmdlib.training.config import RunConfig
+
+__all__ = [
+    "TrainResult",
+    "CHECKPOINT_NAME",
+    "SCALAR_TERMS",
+    "resolve_device",
+    "evaluate_objective",
+    "train",
+    "train_or_load",
+]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+SCALAR_TERMS = ("loss", "reconstruction", "kl", "elbo", "position_error", "angle_error")
+EpochCallback = Callable[[int, dict[str, float]], None]
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns: the model (best weights, eval mode), the per-epoch history, the
+    validation metrics of the best weights, the checkpoint path (None without ``run_dir``)."""
+
+    model: HmdVAE
+    config: RunConfig
+    history: list[dict[str, float]]
+    metrics: dict[str, Any]
+    checkpoint_path: Path | None
+    trained_epochs: int = 0
+    resumed: bool = False
+    loaded: bool = False
+    stopped_early: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    """``"auto"`` -> CUDA when available, else CPU; any other string is passed to ``torch.device``."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _decoder_sha(config: RunConfig) -> str:
+    return file_sha256(config.decoder_checkpoint) if config.has_frozen_decoder else ""
+
+
+@torch.no_grad()
+def evaluate_objective(
+    model: HmdVAE,
+    windows,
+    config: RunConfig,
+    generator: torch.Generator | None = None,
+    batch_size: int | None = None,
+    iwae_samples: int = 0,
+) -> dict[str, Any]:
+    """The terms of Eq. (7) averaged over all examples of ``windows`` (a ``MotionWindows``).
+
+    With ``iwae_samples = K > 0`` adds ``iwae`` (the K-sample bound, mean per example). Per-joint errors come
+    back as lists of 22 floats.
+    """
+    was_training = model.training
+    model.eval()
+    device = next(model.parameters()).device
+    totals: dict[str, Any] = {}
+    count = 0
+    for batch in windows.iterate(batch_size or config.batch_size, shuffle=False):
+        batch = batch.to(device)
+        terms = elbo_terms(
+            model,
+            batch,
+            config.beta,
+            config.num_samples,
+            generator,
+            config.sigma_translation,
+            config.sigma_rotation,
+        )
+        if iwae_samples:
+            terms["iwae"] = iwae_bound(
+                model, batch, iwae_samples, generator, config.sigma_translation, config.sigma_rotation
+            ).mean()
+        n = model.targets(batch).shape[:-3].numel()
+        for k, v in terms.items():
+            totals[k] = totals.get(k, 0.0) + v.detach().double().cpu() * n
+        count += n
+    model.train(was_training)
+    if count == 0:
+        return {}
+    out: dict[str, Any] = {}
+    for k, v in totals.items():
+        v = v / count
+        out[k] = v.tolist() if v.dim() else float(v)
+    return out
+
+
+def _scalars(terms: dict[str, Any], prefix: str) -> dict[str, float]:
+    return {f"{prefix}{k}": float(terms[k]) for k in SCALAR_TERMS if k in terms}
+
+
+def _clone_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+
+
+def train(
+    config: RunConfig,
+    data,
+    run_dir: str | Path | None = None,
+    progress: bool = False,
+    resume: bool = True,
+    callbacks: Sequence[EpochCallback] = (),
+) -> TrainResult:
+    """Train the model of ``config`` on ``data`` (a ``PreparedData``: ``train``, ``validation`` windows and a
+    ``manifest_hash``).
+
+    Each epoch: one pass over the shuffled training windows with Adam, then the objective on the validation
+    windows; the best weights by validation loss are kept, and training stops after ``config.patience``
+    epochs without improvement (or at ``config.max_epochs``). With ``run_dir`` the checkpoint
+    ``run_dir/checkpoint.pt`` is rewritten (atomically) after every epoch, and with ``resume=True`` an
+    existing one of the same config and data is continued (a finished one is only loaded). ``callbacks``
+    are called as ``cb(epoch, history_entry)`` after each epoch's checkpoint.
+
+    Raises CheckpointError when ``run_dir`` holds a checkpoint of another config or data and ``resume``.
+    """
+    device = resolve_device(config.device)
+    manifest_hash = str(data.manifest_hash)
+    decoder_sha = _decoder_sha(config)
+    path = Path(run_dir) / CHECKPOINT_NAME if run_dir is not None else None
+
+    model = build_model(config).to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
+    shuffle_gen = torch.Generator().manual_seed(config.seed + 1)
+    noise_gen = torch.Generator(device=device).manual_seed(config.seed + 2)
+    history: list[dict[str, float]] = []
+    start_epoch, best_loss, bad_epochs = 0, float("inf"), 0
+    best_state, best_metrics = _clone_state(model), {}
+    resumed = False
+
+    if path is not None and resume and path.exists():
+        payload = read_checkpoint(path)
+        mismatch = [
+            name
+            for name, ours, theirs in (
+                ("config", config.identity_hash(), payload["config_hash"]),
+                ("data manifest", manifest_hash, payload["manifest_hash"]),
+                ("decoder checkpoint", decoder_sha, payload.get("decoder_checkpoint_sha256", "")),
+            )
+            if ours != theirs
+        ]
+        if mismatch:
+            raise CheckpointError(
+                f"checkpoint {path} belongs to another run (different {', '.join(mismatch)}); "
+                "use another run_dir, resume=False to overwrite it, or train_or_load"
+            )
+        if payload["finished"]:
+            model, _, meta = load_checkpoint(path, device)
+            return TrainResult(
+                model,
+                config,
+                meta["history"],
+                meta["metrics"],
+                path,
+                0,
+                False,
+                True,
+                bool(meta.get("stopped_early", False)),
+            )
+        state = payload["resume"]
+        model.load_state_dict(state["model_state"], strict=True)
+        optimizer.load_state_dict(state["optimizer"])
+        shuffle_gen.set_state(state["shuffle_rng"])
+        noise_gen.set_state(state["noise_rng"])
+        start_epoch, best_loss, bad_epochs = state["epoch"], state["best_loss"], state["bad_epochs"]
+        best_state, best_metrics, history = payload["model_state"], payload["metrics"], payload["history"]
+        resumed = True
+
+    epochs = range(start_epoch, config.max_epochs)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=config.max_epochs, initial=start_epoch, desc=f"{config.name} epochs", unit="epoch")
+    stopped_early = False
+    has_validation = len(data.validation) > 0
+    epoch = start_epoch
+    for epoch in epochs:
+        t0 = time.perf_counter()
+        model.train()
+        sums = {k: 0.0 for k in SCALAR_TERMS}
+        n_batches = 0
+        batches = data.train.iterate(config.batch_size, shuffle=True, generator=shuffle_gen)
+        if progress:
+            from tqdm.auto import tqdm
+
+            batches = tqdm(
+                batches,
+                total=data.train.num_batches(config.batch_size),
+                desc=f"epoch {epoch + 1}",
+                leave=False,
+                unit="batch",
+            )
+        for batch in batches:
+            batch = batch.to(device)
+            terms = elbo_terms(
+                model,
+                batch,
+                config.beta,
+                config.num_samples,
+                noise_gen,
+                config.sigma_translation,
+                config.sigma_rotation,
+            )
+            optimizer.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            if config.grad_clip_norm > 0:
+                torch.nn.utils.clip_grad_norm_(params, config.grad_clip_norm)
+            optimizer.step()
+            for k in SCALAR_TERMS:
+                sums[k] += float(terms[k].detach())
+            n_batches += 1
+            if progress:
+                batches.set_postfix(
+                    loss=f"{float(terms['loss'].detach()):.1f}",
+                    rec=f"{float(terms['reconstruction'].detach()):.1f}",
+                    kl=f"{float(terms['kl'].detach()):.2f}",
+                    pos_cm=f"{100 * float(terms['position_error']):.2f}",
+                )
+        train_terms = {k: v / max(n_batches, 1) for k, v in sums.items()}
+        if has_validation:
+            val_terms = evaluate_objective(
+                model, data.validation, config, torch.Generator(device=device).manual_seed(config.seed + 3)
+            )
+        else:  # no validation windows: select on the training loss
+            val_terms = dict(train_terms)
+        entry = {
+            "epoch": epoch + 1,
+            **_scalars(train_terms, "train_"),
+            **_scalars(val_terms, "val_"),
+            "seconds": time.perf_counter() - t0,
+        }
+        history.append(entry)
+        if val_terms["loss"] < best_loss:
+            best_loss, bad_epochs = float(val_terms["loss"]), 0
+            best_state, best_metrics = _clone_state(model), {**val_terms, "epoch": epoch + 1}
+        else:
+            bad_epochs += 1
+        stopped_early = config.patience > 0 and bad_epochs >= config.patience
+        finished = stopped_early or epoch + 1 >= config.max_epochs
+        if path is not None:
+            save_checkpoint(
+                path,
+                _payload(
+                    config,
+                    manifest_hash,
+                    decoder_sha,
+                    best_state,
+                    best_metrics,
+                    history,
+                    finished,
+                    stopped_early,
+                    model,
+                    optimizer,
+                    shuffle_gen,
+                    noise_gen,
+                    epoch + 1,
+                    best_loss,
+                    bad_epochs,
+                ),
+            )
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(
+                val_loss=f"{val_terms['loss']:.1f}", val_pos_cm=f"{100 * val_terms['position_error']:.2f}"
+            )
+        for cb in callbacks:
+            cb(epoch + 1, entry)
+        if stopped_early:
+            break
+    if bar is not None:
+        bar.close()
+    trained = len(history) - (start_epoch if resumed else 0)
+    if not best_metrics:  # max_epochs = 0: the initial weights
+        best_metrics = (
+            evaluate_objective(
+                model, data.validation, config, torch.Generator(device=device).manual_seed(config.seed + 3)
+            )
+            if has_validation
+            else {}
+        )
+        if path is not None:
+            save_checkpoint(
+                path,
+                _payload(
+                    config,
+                    manifest_hash,
+                    decoder_sha,
+                    best_state,
+                    best_metrics,
+                    history,
+                    True,
+                    False,
+                    model,
+                    optimizer,
+                    shuffle_gen,
+                    noise_gen,
+                    0,
+                    best_loss,
+                    bad_epochs,
+                ),
+            )
+    model.load_state_dict(best_state, strict=True)
+    model.eval()
+    return TrainResult(model, config, history, best_metrics, path, trained, resumed, False, stopped_early)
+
+
+def _payload(
+    config,
+    manifest_hash,
+    decoder_sha,
+    best_state,
+    best_metrics,
+    history,
+    finished,
+    stopped_early,
+    model,
+    optimizer,
+    shuffle_gen,
+    noise_gen,
+    epoch,
+    best_loss,
+    bad_epochs,
+) -> dict[str, Any]:
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "config": config.to_dict(),
+        "config_hash": config.identity_hash(),
+        "manifest_hash": manifest_hash,
+        "decoder_checkpoint_sha256": decoder_sha,
+        "seed": config.seed,
+        "code_version": code_version(),
+        "model_state": best_state,
+        "metrics": best_metrics,
+        "history": copy.deepcopy(history),
+        "finished": finished,
+        "stopped_early": stopped_early,
+        "resume": {
+            "model_state": _clone_state(model),
+            "optimizer": optimizer.state_dict(),
+            "shuffle_rng": shuffle_gen.get_state(),
+            "noise_rng": noise_gen.get_state().cpu(),
+            "epoch": epoch,
+            "best_loss": best_loss,
+            "bad_epochs": bad_epochs,
+        },
+    }
+
+
+def train_or_load(config: RunConfig, data, run_dir: str | Path, progress: bool = False) -> TrainResult:
+    """Load ``run_dir/checkpoint.pt`` when it is a finished run of this config and data; otherwise train
+    (continuing an unfinished run of the same config and data, replacing a run of another one).
+
+    Meant for notebooks: the first execution trains, the next ones load in a second.
+    """
+    path = Path(run_dir) / CHECKPOINT_NAME
+    if path.exists():
+        try:
+            payload = read_checkpoint(path)
+            same = (
+                payload["config_hash"] == config.identity_hash()
+                and payload["manifest_hash"] == str(data.manifest_hash)
+                and payload.get("decoder_checkpoint_sha256", "") == _decoder_sha(config)
+            )
+        except CheckpointError:
+            same = False  # corrupt or foreign: retrain over it
+        return train(config, data, run_dir, progress=progress, resume=same)
+    return train(config, data, run_dir, progress=progress)
