@@ -21,6 +21,7 @@ dependencies:
   - hypothesis>=6.80
   - ruff>=0.5
   - pyyaml>=6
+  - tomli>=2
   - pip
   - pip:
       - roma>=1.4

@@ -16,6 +16,7 @@ CONDA_NAMES = {"pytorch": "torch"}  # conda package name -> pip name
 
 
 def _split(requirement: str) -> tuple[str, str]:
+    requirement = requirement.split(";")[0]  # environment markers: conda has no equivalent
     m = re.match(r"^\s*([A-Za-z0-9_.\-]+)\s*(.*)$", requirement)
     assert m, requirement
     return m.group(1).lower().replace("_", "-"), m.group(2).replace(" ", "")
