@@ -323,14 +323,17 @@ def bvh_pose_forward_kinematics(
     return R, p
 
 
-def load_bvh(path: str | Path, skeleton_map: str = "auto", skeleton=None):
+def load_bvh(path: str | Path, skeleton_map: str = "auto", skeleton=None, torso: str = "natural"):
     """Import a BVH clip as a :class:`~hmdlib.data.motion.MotionSequence` on the SMPL-22 skeleton.
 
     skeleton_map: ``"auto"`` (pick the joint map whose names fit), ``"bandai"``, ``"cmu"`` (either CMU
-    naming) or ``"cmu_3dsmax"``; see :data:`hmdlib.data.retarget.SKELETON_FAMILIES`. The motion is retargeted by :func:`hmdlib.data.retarget.retarget_bvh`; the root
-    position is the world pelvis position in metres with the source's heights kept (both Bandai and CMU
-    have their floor near y = 0), at the source frame rate.
+    naming) or ``"cmu_3dsmax"``; see :data:`hmdlib.data.retarget.SKELETON_FAMILIES`.
+    torso: ``"natural"`` (SMPL's own spine, neck and collar shape; default) or ``"follow"`` (every chain
+    bone along the rig's), see :func:`hmdlib.data.retarget.aligned_joints`.
+    The motion is retargeted by :func:`hmdlib.data.retarget.retarget_bvh`; the root position is the
+    world pelvis position in metres with the source's heights kept (both Bandai and CMU have their floor
+    near y = 0), at the source frame rate.
     """
     from hmdlib.data.retarget import retarget_bvh
 
-    return retarget_bvh(parse_bvh(path), skeleton_map=skeleton_map, skeleton=skeleton)
+    return retarget_bvh(parse_bvh(path), skeleton_map=skeleton_map, skeleton=skeleton, torso=torso)

@@ -1,29 +1,29 @@
 """Retarget BVH motion onto the SMPL-22 mean skeleton.
 
 Copying BVH rotations onto SMPL is wrong: the source rest poses are not T-poses and the local joint
-frames differ (Bandai bones run along their local x axis). Instead, for every frame t and SMPL joint j:
+frames differ (Bandai bones run along their local x axis). Instead, for every frame t and SMPL joint j,
+with ``S_j(t)`` the source global rotation of j's *rotation source* joint:
 
-1. BVH forward kinematics gives the source global rotation ``S_j(t)`` of j's *rotation source* joint and
-   the source positions ``p(t)`` of the joints j's bones run to.
-2. With the SMPL rest bone ``o_j`` (from j to its *primary child*) and the source bone direction
-   ``d_j(t) = normalise(p_child(t) - p_j(t))``, the SMPL global rotation is the two-vector alignment
-
-       G_j o_j  ||  d_j(t)                       (the bone direction is reproduced exactly)
-       G_j a_j  in the half-plane of d_j(t) and S_j(t) C_j a_j   (twist from the source)
-
-   where ``a_j`` is a fixed SMPL axis perpendicular to ``o_j`` and ``C_j`` is a constant calibration.
-3. Joints without a primary child in SMPL-22 (head, wrists, feet) take ``G_j = S_j(t) C_j``: their
-   orientation equals the source's up to the constant ``C_j``.
+1. **Calibrated rotation transfer**: ``G_j(t) = S_j(t) C_j``, with the constant calibration
+   ``C_j = S_j(ref)^T G_j(ref)`` that maps a neutral source reference pose onto a neutral SMPL pose
+   ``G(ref)`` (:func:`_reference_pose`): SMPL's own rest shape for the spine, neck, head, collars, wrists
+   and feet (identity local rotations), minimal-twist rotations onto the source bones for the limbs.
+   The reference is the BVH rest pose where that is a T-pose (CMU); Bandai's rest pose has every bone
+   along +x, so its map carries a measured neutral standing pose (:data:`SkeletonMap.reference_pose`).
+2. **Limb alignment** (:data:`ALIGNED_JOINTS`: hips, knees, ankles, shoulders, elbows): ``G_j`` is turned
+   by the minimal rotation that lays the SMPL rest bone ``o_j`` (j to its primary child) exactly onto the
+   source bone ``d_j(t)``; on rigid source bones this is the identity up to rounding.
+3. A joint driven by the same source joint as its primary child (Bandai's spine1, spine2: one source
+   bone) takes half of the calibrated rotation from its parent, so the bend is shared.
 4. ``local = global_to_local_rotations(G)``; the root position is the SMPL-shaped pelvis point that moves
    rigidly with the source root (:func:`_pelvis_offset`), in metres.
 
-Branching joints (pelvis, spine3) instead take the weighted Wahba (Kabsch) fit to all their bones.
-
-Calibration ``C_j = S_j(ref)^T G_j(ref)``, computed once per skeleton (not per clip) from a reference
-pose in which the SMPL pose ``G(ref)`` follows the source bones with the least twist (pelvis: Wahba fit
-to its three bones; others: minimal rotation of the parent's frame onto the source bone). The reference
-is the BVH rest pose where that is a standing T-pose (CMU); Bandai's rest pose has every bone along +x,
-so its map carries a fixed axis-aligned standing pose (:data:`SkeletonMap.reference_pose`).
+Why the spine is not fitted to the rig's bones: the rigs' torso joints do not sit where SMPL's do (SMPL's
+spine3 is 25 degrees forward of spine2, its head joint 38 degrees forward of the neck axis; Bandai's
+Spine-Chest-Neck-Head are collinear when standing). Laying every SMPL bone along the rig's
+(``torso="follow"``) bends SMPL's spine3 and neck by 40-60 degrees in ordinary standing and walking;
+the default ``torso="natural"`` keeps SMPL's neutral spine shape and moves it with the source, so the
+torso bones differ from the rig's by a constant in the body frame instead.
 """
 
 from __future__ import annotations
@@ -60,13 +60,27 @@ PRIMARY_CHILD: tuple[int | None, ...] = (
 )  # fmt: skip
 
 
-# Branching joints fit all their bones at once (weights: the spine and neck count more than the collars,
-# whose rest directions differ most between skeletons).
-BRANCH_WEIGHTS: dict[int, dict[int, float]] = {0: {1: 1.0, 2: 1.0, 3: 1.0}, 9: {12: 2.0, 13: 1.0, 14: 1.0}}
+# Limb joints whose bone to the primary child is laid exactly onto the source bone (hips, knees, ankles,
+# collars, shoulders, elbows); the others (pelvis, spine, neck, head, wrists, feet) take the calibrated
+# source rotation as it is, so SMPL keeps its own spine curvature and head carriage.
+ALIGNED_JOINTS: frozenset[int] = frozenset({1, 2, 4, 5, 7, 8, 16, 17, 18, 19})
+TORSO_JOINTS: frozenset[int] = frozenset({3, 6, 9, 12, 13, 14})
+"""Spine, neck and collar joints: rotation transfer with ``torso="natural"``, aligned with ``"follow"``."""
+TORSO_MODES = ("natural", "follow")
 
 
-def _valid_bone(positions: np.ndarray, j: int, c: int) -> bool:
-    return bool(np.linalg.norm(positions[:, c] - positions[:, j], axis=-1).min() > 1e-4)
+def aligned_joints(torso: str = "natural") -> frozenset[int]:
+    """SMPL joints whose primary bone is laid exactly onto the source bone, for a ``torso`` mode.
+
+    ``"natural"``: the limbs only (:data:`ALIGNED_JOINTS`); the spine, neck and collars keep SMPL's rest
+    shape relative to the calibrated source rotations (natural local rotations; their bones differ from the
+    source rig's by a constant in the body frame). ``"follow"``: also :data:`TORSO_JOINTS`, so every chain
+    bone points exactly along the rig's (local spine and neck rotations then absorb the difference
+    between the rig's joint layout and SMPL's: 25-55 degrees on Bandai and CMU).
+    """
+    if torso not in TORSO_MODES:
+        raise MotionDataError(f"torso must be one of {TORSO_MODES}, got {torso!r}")
+    return ALIGNED_JOINTS if torso == "natural" else ALIGNED_JOINTS | TORSO_JOINTS
 
 
 @dataclass(frozen=True)
@@ -178,15 +192,21 @@ _CMU_3DSMAX = _sided(
 )
 _CMU_SCALE = 0.0254 / 0.45  # the ASF length unit: 1/0.45 inch, 0.05644 m
 
-# Bandai's BVH rest pose has every bone along +x. Its standing reference: for each joint, the
-# axis-aligned rotation (multiple of 90 deg) nearest to its first-frame local rotation, taken as the most
-# common one over all 524 clips of datasets 1 and 2 (363-524 votes per joint); arms left horizontal
-# (identity) so the reference is a T-pose like SMPL's rest.
+# Bandai's BVH rest pose has every bone along +x, so its map carries a neutral standing reference: each
+# joint's chordal mean of the first-frame local rotations over the 50 "normal"-style clips of dataset 2
+# (they all start standing, arms hanging; median spread 1.4-8.5 deg per joint). Hips: any heading will
+# do (the calibration is invariant to the root rotation).
 _BANDAI_REFERENCE = (
-    ("Hips", (90, 0, 0)), ("Spine", (0, 90, 0)),
-    ("Shoulder_L", (-90, 0, -90)), ("Shoulder_R", (90, 0, -90)),
-    ("UpperLeg_L", (180, 0, 0)), ("UpperLeg_R", (-180, 0, 180)),
-    ("Foot_L", (0, 0, -90)), ("Foot_R", (0, 0, -90)),
+    ("Hips", (90.0, 0.0, 0.0)), ("Spine", (89.4, 85.5, -89.0)), ("Chest", (1.3, -0.1, 0.9)),
+    ("Neck", (1.9, -1.8, 2.6)), ("Head", (5.4, -0.2, -3.9)),
+    ("Shoulder_L", (-89.9, -0.3, -71.8)), ("UpperArm_L", (-67.3, 31.9, -15.6)),
+    ("LowerArm_L", (4.0, 9.4, -29.8)), ("Hand_L", (5.2, 5.5, -6.1)),
+    ("Shoulder_R", (88.0, 6.5, -72.3)), ("UpperArm_R", (-64.7, 34.4, -8.8)),
+    ("LowerArm_R", (3.8, 9.6, -24.1)), ("Hand_R", (7.4, 5.3, -1.9)),
+    ("UpperLeg_L", (-176.1, -9.0, -4.5)), ("LowerLeg_L", (0.0, 0.1, 20.8)),
+    ("Foot_L", (-0.1, 2.7, -61.6)), ("Toes_L", (-0.1, -0.1, -19.5)),
+    ("UpperLeg_R", (-179.3, 12.1, 172.1)), ("LowerLeg_R", (0.0, 0.1, 22.5)),
+    ("Foot_R", (1.4, 3.0, -61.5)), ("Toes_R", (0.0, -0.1, -20.7)),
 )  # fmt: skip
 
 SKELETON_MAPS: dict[str, SkeletonMap] = {
@@ -242,13 +262,6 @@ def _frame(primary: np.ndarray, secondary: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, np.cross(e1, e2)], -1)
 
 
-def _two_vector(o: np.ndarray, a: np.ndarray, d: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotation G with G o || d exactly and G a in the half-plane of (d, v). Shapes broadcast, [..., 3]."""
-    return _frame(d, v) @ np.swapaxes(
-        _frame(np.broadcast_to(o, d.shape), np.broadcast_to(a, d.shape)), -1, -2
-    )
-
-
 def _minimal_rotation(u: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Smallest rotation taking direction u to direction w, [..., 3] -> [..., 3, 3] (u = -w: about any normal)."""
     u, w = _normalise(u), _normalise(w)
@@ -264,21 +277,6 @@ def _minimal_rotation(u: np.ndarray, w: np.ndarray) -> np.ndarray:
     K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -axis[..., 2], axis[..., 1], -axis[..., 0]
     K = K - np.swapaxes(K, -1, -2)
     return np.eye(3) + np.sin(angle)[..., None, None] * K + (1 - np.cos(angle))[..., None, None] * (K @ K)
-
-
-def _wahba(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Rotation R minimising sum |R src_k - dst_k|^2 (Kabsch). src: [K, 3], dst: [..., K, 3] -> [..., 3, 3]"""
-    M = np.swapaxes(dst, -1, -2) @ src  # [..., 3, 3]
-    U, _, Vt = np.linalg.svd(M)
-    D = np.ones(U.shape[:-1])
-    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
-    return (U * D[..., None, :]) @ Vt
-
-
-def _perpendicular_axis(o: np.ndarray) -> np.ndarray:
-    """A fixed unit axis perpendicular to o: the coordinate axis least aligned with it, orthogonalised."""
-    e = np.eye(3)[np.argmin(np.abs(_normalise(o)))]
-    return _normalise(e - (e @ _normalise(o)) * _normalise(o))
 
 
 # --- the retargeting ---------------------------------------------------------------------------------
@@ -332,42 +330,74 @@ def _bones(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return vec, valid & np.array([c is not None for c in PRIMARY_CHILD])
 
 
-def _reference_pose(src: _Source, skeleton: Skeleton) -> np.ndarray:
-    """SMPL global rotations [22, 3, 3] that follow the (single-frame) source bones with least twist."""
+def _reference_pose(src: _Source, skeleton: Skeleton, aligned: frozenset[int] = ALIGNED_JOINTS) -> np.ndarray:
+    """Neutral SMPL global rotations [22, 3, 3] for a (single-frame) source reference pose.
+
+    * pelvis: the frame of the hip line and the pelvis->neck chord, fitted to the source's;
+    * torso, neck, head, wrists, feet (:data:`TRANSFER_JOINTS`, :data:`PRIMARY_CHILD` None): identity local
+      rotation, so SMPL's own spine curvature and head carriage stand for the source's neutral ones;
+    * limbs (:data:`ALIGNED_JOINTS`): the parent's frame turned by the minimal rotation that lays the SMPL
+      rest bone onto the source bone (no twist about the bone relative to the parent).
+    """
     rest = skeleton.rest_joints.numpy()
     pos = src.positions[0]
     G = np.zeros((NUM_JOINTS, 3, 3))
-    kids = [c for c, p in enumerate(PARENTS) if p == 0]
-    src_dirs = _normalise(pos[kids] - pos[0])
-    G[0] = _wahba(_normalise(rest[kids] - rest[0]), src_dirs)
+    G[0] = _frame(pos[1] - pos[2], pos[12] - pos[0]) @ _frame(rest[1] - rest[2], rest[12] - rest[0]).T
     vec, valid = _bones(src.positions[:1])
     for j in range(1, NUM_JOINTS):
         G[j] = G[PARENTS[j]]
         c = PRIMARY_CHILD[j]
-        if c is not None and valid[j]:
+        if j in aligned and valid[j]:
             G[j] = _minimal_rotation(G[j] @ (rest[c] - rest[j]), vec[0, j]) @ G[j]
     return G
 
 
-def calibrate(data: BvhData, smap: SkeletonMap, skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+_CALIBRATIONS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # per skeleton, not per clip
+
+
+def calibrate(
+    data: BvhData, smap: SkeletonMap, skeleton: Skeleton, torso: str = "natural"
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-skeleton calibration from the map's reference pose (it depends on the skeleton, not the clip).
 
-    -> (rotations C_j [22, 3, 3] with ``G_j(ref) = S_j(ref) C_j``, pelvis offset [3], see :func:`_pelvis_offset`)
+    -> (rotations C_j [22, 3, 3] with ``G_j(ref) = S_j(ref) C_j`` for the neutral SMPL pose ``G(ref)`` of
+    :func:`_reference_pose`, pelvis offset [3], see :func:`_pelvis_offset`). Cached on the source
+    hierarchy, map, SMPL skeleton and ``torso`` (every clip of a dataset shares them).
     """
-    local = {
-        name: so3.euler_to_matrix("ZXY", torch.tensor(angles, dtype=torch.float64), degrees=True).numpy()
-        for name, angles in smap.reference_pose
-    }
-    R, p = bvh_pose_forward_kinematics(data.skeleton, local, smap.scale)
-    idx = data.skeleton.index
+    sk = data.skeleton
+    rest = skeleton.rest_joints.numpy()
+    key = (smap, torso, sk.names, sk.parents, sk.offsets.tobytes(), rest.tobytes())
+    if key in _CALIBRATIONS:
+        C, offset = _CALIBRATIONS[key]
+        return C.copy(), offset.copy()
+    local = {}
+    if smap.reference_pose:
+        names, angles = zip(*smap.reference_pose, strict=True)
+        R = so3.euler_to_matrix("ZXY", torch.tensor(angles, dtype=torch.float64), degrees=True).numpy()
+        local = dict(zip(names, R, strict=True))
+    R, p = bvh_pose_forward_kinematics(sk, local, smap.scale)
+    idx = sk.index
     ref = _Source(
         R[None, [idx(n) for n in smap.rotation_source]],
         np.stack([p[[idx(n) for n in names]].mean(0) for names in smap.position_source])[None],
     )
     offset = _pelvis_offset(ref, skeleton)
     ref = _with_pelvis(ref, offset)
-    G = _reference_pose(ref, skeleton)
-    return np.swapaxes(ref.rotations[0], -1, -2) @ G, offset
+    G = _reference_pose(ref, skeleton, aligned_joints(torso))
+    C = np.swapaxes(ref.rotations[0], -1, -2) @ G
+    if len(_CALIBRATIONS) >= 64:
+        _CALIBRATIONS.clear()
+    _CALIBRATIONS[key] = (C, offset)
+    return C.copy(), offset.copy()
+
+
+def _sqrt_rotation(R: np.ndarray) -> np.ndarray:
+    """The rotation halfway from identity to R (same axis, half the angle). [..., 3, 3]"""
+    q = so3.matrix_to_quaternion(torch.from_numpy(R)).numpy()  # (x, y, z, w)
+    q = q * np.where(q[..., 3:] < 0, -1.0, 1.0)  # shortest arc
+    q[..., 3] += 1.0
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return so3.quaternion_to_matrix(torch.from_numpy(q)).numpy()
 
 
 def retarget_global_rotations(
@@ -375,29 +405,33 @@ def retarget_global_rotations(
     source_positions: np.ndarray,
     calibration: np.ndarray,
     skeleton: Skeleton | None = None,
+    rotation_source: tuple[str, ...] | None = None,
+    torso: str = "natural",
 ) -> np.ndarray:
     """SMPL global rotations from source rotations and positions (module docstring, steps 2-3).
 
     source_rotations: shape=[T, 22, 3, 3] (global rotation of each SMPL joint's source joint);
     source_positions: shape=[T, 22, 3]; calibration: shape=[22, 3, 3] -> shape=[T, 22, 3, 3]
+    rotation_source: the map's source joint names; a joint driven by the same source joint as its
+    primary child (Bandai's spine1 and spine2) takes half of the calibrated rotation from its parent.
     """
     skeleton = skeleton or Skeleton.smpl_mean()
     rest = skeleton.rest_joints.numpy()
+    aligned = aligned_joints(torso)
     vec, valid = _bones(source_positions)
-    G = source_rotations @ calibration  # orientation-only joints keep S_j C_j
-    for j in range(NUM_JOINTS):
-        c = PRIMARY_CHILD[j]
-        if c is None or not valid[j]:
-            continue
-        kids = [k for k in BRANCH_WEIGHTS.get(j, {}) if _valid_bone(source_positions, j, k)]
-        if len(kids) >= 2:  # branching joint: weighted Wahba fit to all of its bones
-            w = np.array([BRANCH_WEIGHTS[j][k] for k in kids])[:, None]
-            o = _normalise(rest[kids] - rest[j]) * w
-            G[:, j] = _wahba(o, _normalise(source_positions[:, kids] - source_positions[:, j, None]))
-            continue
-        o = rest[c] - rest[j]
-        a = _perpendicular_axis(o)
-        G[:, j] = _two_vector(o, a, vec[:, j], G[:, j] @ a)
+    G = source_rotations @ calibration  # calibrated rotation transfer, G_j = S_j C_j
+    for j in range(1, NUM_JOINTS):
+        c, p = PRIMARY_CHILD[j], PARENTS[j]
+        if (
+            torso == "natural"
+            and rotation_source is not None
+            and c is not None
+            and rotation_source[j] == rotation_source[c]
+            and rotation_source[j] != rotation_source[p]
+        ):
+            G[:, j] = G[:, p] @ _sqrt_rotation(np.swapaxes(G[:, p], -1, -2) @ G[:, c])
+        elif j in aligned and valid[j]:
+            G[:, j] = _minimal_rotation(G[:, j] @ (rest[c] - rest[j]), vec[:, j]) @ G[:, j]
     return G
 
 
@@ -427,12 +461,17 @@ def retarget_bvh(
     skeleton_map: str | SkeletonMap = "auto",
     skeleton: Skeleton | None = None,
     return_source: bool = False,
+    torso: str = "natural",
 ):
     """A parsed BVH as a :class:`MotionSequence` on SMPL-22 (see the module docstring).
 
     skeleton_map: ``"auto"``, a key of :data:`SKELETON_MAPS` or a :class:`SkeletonMap`.
     return_source: also return the source positions [T, 22, 3] (metres) the bones were fitted to.
+    torso: ``"natural"`` (default: natural SMPL spine, neck and collar rotations) or ``"follow"`` (every
+        chain bone along the rig's), see :func:`aligned_joints`.
     """
+    if torso not in TORSO_MODES:
+        raise MotionDataError(f"{data.path}: torso must be one of {TORSO_MODES}, got {torso!r}")
     skeleton = skeleton or Skeleton.smpl_mean()
     if isinstance(skeleton_map, SkeletonMap):
         smap = skeleton_map
@@ -444,9 +483,9 @@ def retarget_bvh(
         raise MotionDataError(
             f"{data.path}: unknown skeleton_map {skeleton_map!r}; use 'auto' or one of {', '.join(SKELETON_FAMILIES)}"
         )
-    C, offset = calibrate(data, smap, skeleton)
+    C, offset = calibrate(data, smap, skeleton, torso)
     src = _with_pelvis(_gather(data, smap), offset)
-    G = retarget_global_rotations(src.rotations, src.positions, C, skeleton)
+    G = retarget_global_rotations(src.rotations, src.positions, C, skeleton, smap.rotation_source, torso)
     local = global_to_local_rotations(torch.from_numpy(G), skeleton).float()
     seq = MotionSequence(
         name=_stem(data.path),

@@ -9,9 +9,13 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import torch
 
 from hmdlib.data.amass import load_amass_npz
 from hmdlib.data.bvh import load_bvh
@@ -46,11 +50,11 @@ class ImportReport:
 
 
 def _load(
-    path: Path, root: Path, layout: str, skeleton_map: str, skeleton: Skeleton | None
+    path: Path, root: Path, layout: str, skeleton_map: str, skeleton: Skeleton | None, torso: str = "natural"
 ) -> MotionSequence:
     suffix = path.suffix.lower()
     if suffix == ".bvh":
-        return load_bvh(path, skeleton_map=skeleton_map, skeleton=skeleton)
+        return load_bvh(path, skeleton_map=skeleton_map, skeleton=skeleton, torso=torso)
     if suffix == ".npz":
         if path.name == "shape.npz":
             raise MotionDataError(f"{path}: no motion (AMASS body-shape file)")
@@ -71,6 +75,8 @@ def import_directory(
     skeleton: Skeleton | None = None,
     strict: bool = False,
     progress: bool = False,
+    workers: int = 1,
+    torso: str = "natural",
 ) -> ImportReport:
     """Import every ``.bvh`` / ``.npz`` under ``root`` matching the glob ``pattern``, in sorted order.
 
@@ -80,6 +86,10 @@ def import_directory(
         absent ones are reported in ``skipped``, and it is an error when none is present.
     strict: raise the first :class:`MotionDataError` instead of recording it in ``ImportReport.skipped``.
     progress: show a tqdm bar.
+    workers: processes to load files in (1: in this process). Each worker uses one torch thread;
+        the result (order, skips) is the same for any number. 2 workers import the 524 Bandai clips in
+        about 8 s (docs/real_data.md).
+    torso: BVH retargeting mode, see :func:`hmdlib.data.retarget.aligned_joints`.
     """
     root = Path(root)
     if not root.is_dir():
@@ -102,23 +112,78 @@ def import_directory(
     report = ImportReport()
     for name in sorted(set(datasets or ()) - {p.relative_to(root).parts[0] for p in files}):
         report.skipped.append((str(root / name), "requested dataset not found"))
-    iterator = files
+    if workers < 1:
+        raise MotionDataError(f"{root}: workers must be >= 1, got {workers}")
+    args = [(path, root, layout, skeleton_map, skeleton, torso) for path in files]
+    pool = None
+    if workers > 1 and len(files) > 1:
+        import multiprocessing
+
+        # fork where there is one (as torch's DataLoader does): spawned workers re-import torch (seconds)
+        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+        pool = ProcessPoolExecutor(
+            min(workers, len(files)), mp_context=multiprocessing.get_context(method), initializer=_init_worker
+        )
+        packed = pool.map(_try_load_packed, args, chunksize=max(1, len(files) // (8 * workers)))
+        results = ((None if r is None else _unpack(r, skeleton), e) for r, e in packed)
+    else:
+        results = map(_try_load, args)
     if progress:
         from tqdm.auto import tqdm
 
-        iterator = tqdm(files, desc=f"importing {root.name}", unit="file")
-    for path in iterator:
-        try:
-            report.sequences.append(_load(path, root, layout, skeleton_map, skeleton))
-        except MotionDataError as exc:
+        results = tqdm(results, total=len(files), desc=f"importing {root.name}", unit="file")
+    try:
+        for path, (seq, error) in zip(files, results, strict=True):
+            if error is None:
+                report.sequences.append(seq)
+                continue
             if strict:
-                raise
-            message = str(exc)
+                raise error
+            message = str(error)
             prefix = f"{path}: "
             report.skipped.append(
                 (str(path), message[len(prefix) :] if message.startswith(prefix) else message)
             )
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     return report
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _try_load(args) -> tuple[MotionSequence | None, MotionDataError | None]:
+    try:
+        return _load(*args), None
+    except MotionDataError as exc:
+        return None, exc
+
+
+def _try_load_packed(args) -> tuple[tuple | None, MotionDataError | None]:
+    """:func:`_try_load` for a worker process: numpy arrays pickle far faster than tensors (shared memory)."""
+    seq, error = _try_load(args)
+    if seq is None:
+        return None, error
+    packed = (seq.name, seq.local_rotations.numpy(), seq.root_position.numpy(), seq.fps, seq.provenance)
+    return (packed, seq.factors), None
+
+
+def _unpack(item, skeleton: Skeleton | None) -> MotionSequence:
+    (name, local, root, fps, provenance), factors = item
+    return MotionSequence(
+        name=name,
+        local_rotations=torch.from_numpy(local),
+        root_position=torch.from_numpy(root),
+        fps=fps,
+        provenance=provenance,
+        skeleton=skeleton or Skeleton.smpl_mean(),
+        factors=factors,
+    )
 
 
 def import_amass(

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from hmdlib.data.amass import load_amass_npz
 from hmdlib.data.bvh import load_bvh, parse_bvh
@@ -114,7 +115,25 @@ def test_directory_import_counts_and_reports_skips(tmp_path):
         import_directory(tmp_path, strict=True)
 
 
+def test_directory_import_in_two_processes_gives_the_same_report(tmp_path):
+    smpl_bvh(tmp_path / "smpl.bvh", num_frames=2)
+    (tmp_path / "truncated.bvh").write_text(GOOD[:200])
+    for k in range(3):
+        write_amass(tmp_path / f"good{k}.npz")
+    one, two = import_directory(tmp_path), import_directory(tmp_path, workers=2)
+    assert one.skipped == two.skipped and [s.name for s in one.sequences] == [s.name for s in two.sequences]
+    for a, b in zip(one.sequences, two.sequences, strict=True):
+        assert torch.equal(a.local_rotations, b.local_rotations) and torch.equal(
+            a.root_position, b.root_position
+        )
+        assert a.provenance == b.provenance
+
+
 def test_directory_import_bad_arguments(tmp_path):
+    with pytest.raises(MotionDataError, match="workers must be"):
+        import_directory(tmp_path, workers=0)
+    with pytest.raises(MotionDataError, match="torso must be"):
+        load_bvh(smpl_bvh(tmp_path / "s.bvh", num_frames=2)[0], torso="straight")
     with pytest.raises(MotionDataError, match="not a directory"):
         import_directory(tmp_path / "absent")
     with pytest.raises(MotionDataError, match="unknown layout"):

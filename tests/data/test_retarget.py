@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from hmdlib.data.bvh import bvh_forward_kinematics, parse_bvh
+from hmdlib.data.amass import load_amass_npz
+from hmdlib.data.bvh import bvh_forward_kinematics, load_bvh, parse_bvh
 from hmdlib.data.retarget import (
     SKELETON_MAPS,
     SkeletonMap,
@@ -86,27 +87,108 @@ def test_detect_skeleton_map(shared_data, rel, expected):
     assert detect_skeleton_map(parse_bvh(shared_data / rel)).name == expected
 
 
-def _errors(files):
-    angles, chain = [], []
+LIMB_BONES = (4, 5, 7, 8, 10, 11, 18, 19, 20, 21)  # children of the aligned joints: exact by construction
+FOLLOW_CHAIN = (
+    *LIMB_BONES,
+    6,
+    9,
+    15,
+    16,
+    17,
+)  # with torso="follow": every bone leaving a non-branching joint
+
+
+def _errors(files, torso="natural"):
+    angles, exact = [], []
     for f in files:
-        seq, src = retarget_bvh(parse_bvh(f), return_source=True)
+        seq, src = retarget_bvh(parse_bvh(f), return_source=True, torso=torso)
         a, children = bone_direction_errors(seq, src)
         angles.append(a.mean())
-        # bones leaving non-branching joints are reproduced exactly by construction
-        chain.append(a[:, [k for k, c in enumerate(children) if c not in (1, 2, 3, 12, 13, 14)]].max())
-    return float(np.mean(angles)), float(np.max(chain))
+        chain = LIMB_BONES if torso == "natural" else FOLLOW_CHAIN
+        exact.append(a[:, [k for k, c in enumerate(children) if c in chain]].max())
+    return float(np.mean(angles)), float(np.max(exact))
 
 
+# torso="natural" (default) keeps SMPL's spine, neck and collar shape: its torso bones differ from the rig's
+# by a constant (Bandai 8.3 deg mean over all bones, CMU 6-7.4, docs/real_data.md); "follow" lays every
+# chain bone on the rig's (1.3 deg, as before the fix) at the price of 40-60 deg spine3 and neck rotations.
 @pytest.mark.real_data
-def test_bandai_bone_directions_within_target(shared_data):
+@pytest.mark.parametrize("torso, bound", [("natural", 10.0), ("follow", 3.0)])
+def test_bandai_bone_directions_within_target(shared_data, torso, bound):
     files = sorted((shared_data / "bandai").glob("dataset-*/*.bvh"))[::75]  # 7 clips, both datasets
-    mean, chain = _errors(files)
-    assert mean < 3.0, f"mean bone-direction error {mean:.2f} deg"
-    assert chain < 0.1
+    mean, exact = _errors(files, torso)
+    assert mean < bound, f"mean bone-direction error {mean:.2f} deg"
+    assert exact < 0.1
 
 
 @pytest.mark.real_data
-def test_cmu_bone_directions_within_target(shared_data):
-    mean, chain = _errors(sorted((shared_data / "cmu").glob("*.bvh")))
-    assert mean < 3.0, f"mean bone-direction error {mean:.2f} deg"
-    assert chain < 0.1
+@pytest.mark.parametrize("torso, bound", [("natural", 10.0), ("follow", 3.0)])
+def test_cmu_bone_directions_within_target(shared_data, torso, bound):
+    mean, exact = _errors(sorted((shared_data / "cmu").glob("*.bvh")), torso)
+    assert mean < bound, f"mean bone-direction error {mean:.2f} deg"
+    assert exact < 0.1
+
+
+def _swing_twist(local: torch.Tensor, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Swing and twist angles (deg) of local rotations [..., 3, 3] about the rest bone ``axis`` [3]."""
+    axis = axis / np.linalg.norm(axis)
+    q = so3.matrix_to_quaternion(local.double()).numpy()  # (x, y, z, w)
+    twist = 2 * np.arctan2(np.abs(q[..., :3] @ axis), np.abs(q[..., 3]))
+    swing = np.arccos(np.clip((local.double().numpy() @ axis) @ axis, -1.0, 1.0))
+    return np.degrees(swing), np.degrees(twist)
+
+
+TORSO = [JOINT_NAMES.index(n) for n in ("spine1", "spine2", "spine3", "neck", "head")]
+NEUTRAL_FRAMES = [  # first frames in which the actor stands, arms hanging
+    "bandai/dataset-2/dataset-2_walk_normal_001.bvh",
+    "bandai/dataset-2/dataset-2_raise-up-both-hands_normal_001.bvh",
+    "bandai/dataset-2/dataset-2_wave-left-hand_normal_003.bvh",
+    "cmu/02_01.bvh",
+]
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("rel", NEUTRAL_FRAMES)
+def test_neutral_standing_frame_gives_a_natural_smpl_pose(shared_data, rel):
+    # tolerances: a standing SMPL body has spine/neck/head/collar rotations of a few degrees, shoulders
+    # abducted 60-90 deg down from the T-pose with little humeral twist (Bandai 5-10 deg; CMU 02_01 starts
+    # mid-stride, right arm 31 deg), nearly straight knees
+    seq = load_bvh(shared_data / rel)
+    local = seq.local_rotations[0]
+    angle = np.degrees(so3.geodesic_angle(local.double()).numpy())
+    assert angle[TORSO].max() < 20.0, angle[TORSO].round(1)
+    assert angle[[13, 14]].max() < 20.0
+    assert angle[[4, 5]].max() < 25.0
+    rest = Skeleton.smpl_mean().rest_joints.double().numpy()
+    for sh, el in ((16, 18), (17, 19)):
+        swing, twist = _swing_twist(local[sh], rest[el] - rest[sh])
+        assert 60.0 < swing < 100.0 and twist < 35.0, (JOINT_NAMES[sh], swing, twist)
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("pattern", ["bandai/dataset-2/dataset-2_walk_*_001.bvh", "cmu/02_01.bvh"])
+def test_walking_torso_rotations_match_amass(shared_data, pattern):
+    # AMASS holds true SMPL poses: the per-joint median local angle of spine, neck and head in walking must
+    # not exceed AMASS's by more than 12 deg (the old exact-bone retargeting gave 40-60 deg at spine3 and neck)
+    amass = torch.cat(
+        [load_amass_npz(f).local_rotations for f in sorted((shared_data / "amass").glob("*.npz"))]
+    )
+    walk = torch.cat([load_bvh(f).local_rotations for f in sorted(shared_data.glob(pattern))])
+    med = {
+        k: np.degrees(np.median(so3.geodesic_angle(v.double()).numpy(), 0))
+        for k, v in (("a", amass), ("w", walk))
+    }
+    assert (med["w"][TORSO] - med["a"][TORSO]).max() < 12.0, (med["w"][TORSO], med["a"][TORSO])
+    rest = Skeleton.smpl_mean().rest_joints.double().numpy()
+    for j, child in zip(TORSO[:-1], (6, 9, 12, 15), strict=True):  # twist about each spine/neck bone
+        _, twist = _swing_twist(walk[:, j], rest[child] - rest[j])
+        assert np.median(twist) < 10.0 and np.percentile(twist, 95) < 30.0, (JOINT_NAMES[j], twist.mean())
+
+
+@pytest.mark.real_data
+def test_follow_mode_reproduces_the_rig_bones_with_bent_spines(shared_data):
+    data = parse_bvh(shared_data / "bandai/dataset-2/dataset-2_walk_normal_001.bvh")
+    natural, follow = (retarget_bvh(data, torso=t).local_rotations.double() for t in ("natural", "follow"))
+    spine3_neck = [JOINT_NAMES.index("spine3"), JOINT_NAMES.index("neck")]
+    med = lambda L: np.degrees(np.median(so3.geodesic_angle(L[:, spine3_neck]).numpy(), 0))  # noqa: E731
+    assert med(follow).min() > 25.0 and med(natural).max() < 15.0
