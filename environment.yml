@@ -10,6 +10,7 @@ dependencies:
   - numpy>=1.24
   - scipy>=1.10
   - matplotlib>=3.7
+  - pandas>=1.5
   - seaborn>=0.13
   - emcee>=3.1
   - corner>=2.2
