@@ -152,14 +152,31 @@ def main():
         stats[f"contact_fraction_{tag}"] = float(np.mean([c["contact_fraction"] for c in allc]))
         stats[f"skating_p95_{tag}"] = float(np.median([c["p95_speed"] for c in allc if c["contact_frames"]]))
         del x
-    # two-sample classifier
-    fr = [realism.window_features(x, fps) for x in xr]
-    fs = [realism.window_features(x, fps) for x in xs]
+    # two-sample classifier: the default features, then each feature group on its own
+    groups = realism.WINDOW_FEATURE_GROUPS
+    names = np.array(realism.window_feature_names(groups))
+    fr = [realism.window_features(x, fps, groups=groups) for x in xr]
+    fs = [realism.window_features(x, fps, groups=groups) for x in xs]
     gr = np.concatenate([np.full(len(f), i) for i, f in enumerate(fr)])
     gs = np.concatenate([np.full(len(f), i) for i, f in enumerate(fs)])
     Fr = np.concatenate([f for f in fr if len(f)])
     Fs = np.concatenate([f for f in fs if len(f)])
-    stats["classifier_all_features"] = realism.two_sample_accuracy(Fr, Fs, groups_a=gr, groups_b=gs)
+
+    def accuracy(cols):
+        return realism.two_sample_accuracy(Fr[:, cols], Fs[:, cols], groups_a=gr, groups_b=gs)
+
+    group_of = np.array([n.split("/")[0] for n in names])
+    stats["classifier_all_features"] = accuracy(np.isin(group_of, realism.DEFAULT_WINDOW_FEATURE_GROUPS))
+    stats["classifier_with_acceleration"] = accuracy(np.ones(len(names), bool))["accuracy"]
+    subsets = {g: group_of == g for g in groups}
+    subsets["pose_mean: heights only"] = np.char.endswith(names, "/y") & (group_of == "pose_mean")
+    subsets["pose_mean: pelvis height"] = names == "pose_mean/pelvis/y"
+    subsets["hinge: knees"] = (group_of == "hinge") & np.char.endswith(names, "knee")
+    subsets["hinge: elbows"] = (group_of == "hinge") & np.char.endswith(names, "elbow")
+    stats["classifier_per_group"] = {k: round(accuracy(v)["accuracy"], 3) for k, v in subsets.items()}
+    # the features that differ most (standardised mean difference, synthetic - real)
+    d = (Fs.mean(0) - Fr.mean(0)) / np.sqrt(0.5 * (Fs.var(0) + Fr.var(0)) + 1e-12)
+    stats["largest_effect_sizes"] = {names[i]: round(float(d[i]), 2) for i in np.argsort(-np.abs(d))[:12]}
     print(json.dumps(stats, indent=1))
 
 

@@ -12,10 +12,13 @@ Feet plant on the floor without skating or sinking by construction:
 
 * horizontally, the root is *driven by the stance foot*: each frame the pelvis moves by minus the motion
   of the contact feet relative to the pelvis (weighted by their contact weights), so a foot with weight 1
-  stays exactly where it is, turning included; during the flight phase of running the pelvis keeps its
-  smoothed stance velocity;
-* vertically, the lowest foot joint (ankles and feet, 7, 8, 10, 11) is put on the floor ``y = 0``, plus
-  a ballistic lift during flight.
+  stays where it is, turning included; during the flight phase of running the pelvis keeps its smoothed
+  stance velocity; the path is then smoothed over :data:`_ROOT_SMOOTH` seconds;
+* a two-bone leg IK (hip and knee, the foot keeps its world orientation) then holds each foot on its
+  footprint for its whole contact interval, so the weight hand-over at foot strike and toe-off does not
+  slide either;
+* vertically, the lowest floor point (the foot joints 10, 11 and the virtual heels of
+  :func:`heel_positions`) is put on the floor ``y = 0``, plus a ballistic lift during flight.
 
 Walking and running speed therefore *follow* from cadence and step length (as in people); the ``speed``
 factor is the measured horizontal pelvis speed.
@@ -58,6 +61,8 @@ __all__ = [
     "JOINT_ANGLE_LIMITS_DEG",
     "generate_sequence",
     "generate_dataset",
+    "heel_positions",
+    "HEEL_BACK",
     "mirror_angles",
     "angles_to_rotations",
 ]
@@ -96,7 +101,6 @@ _PELVIS, _SPINE = 0, (3, 6, 9)
 _NECK, _HEAD = 12, 15
 _HIP, _KNEE, _ANKLE, _TOE = (1, 2), (4, 5), (7, 8), (10, 11)
 _COLLAR, _SHOULDER, _ELBOW, _WRIST = (13, 14), (16, 17), (18, 19), (20, 21)
-_FOOT_JOINTS = (7, 8, 10, 11)
 
 # activity codes
 STAND, WALK, RUN, CROUCH, REACH, WAVE, KICK, LEG_RAISE = range(8)
@@ -143,21 +147,26 @@ def _periodic(keys: Sequence[tuple[float, float]]) -> CubicSpline:
 _WALK = {
     "hip": _periodic([(0.0, 24), (0.12, 21), (0.3, 6), (0.5, -9), (0.6, -4), (0.75, 19), (0.88, 27)]),
     "knee": _periodic(
-        [(0.0, 5), (0.13, 18), (0.3, 8), (0.42, 8), (0.6, 40), (0.72, 62), (0.86, 28), (0.96, 6)]
+        [(0.0, 6), (0.13, 20), (0.3, 10), (0.42, 10), (0.6, 42), (0.72, 64), (0.86, 36), (0.95, 12)]
     ),
     "ankle": _periodic(
-        [(0.0, 3), (0.07, -5), (0.3, 7), (0.45, 10), (0.6, -14), (0.7, 0), (0.8, 12), (0.92, 9)]
+        [(0.0, 6), (0.07, -4), (0.3, 7), (0.45, 10), (0.6, -14), (0.7, 0), (0.8, 14), (0.92, 15)]
     ),
     "toe": _periodic([(0.0, 0), (0.4, 5), (0.58, 25), (0.68, 8), (0.8, 0)]),
 }
 _RUN = {
     "hip": _periodic([(0.0, 30), (0.15, 14), (0.36, -12), (0.45, -8), (0.65, 32), (0.85, 42)]),
-    "knee": _periodic([(0.0, 20), (0.12, 40), (0.36, 16), (0.5, 65), (0.7, 100), (0.88, 55)]),
-    "ankle": _periodic([(0.0, 5), (0.12, 16), (0.34, -22), (0.5, -10), (0.8, 5)]),
+    "knee": _periodic([(0.0, 20), (0.12, 40), (0.36, 16), (0.5, 65), (0.7, 100), (0.88, 62), (0.95, 35)]),
+    "ankle": _periodic([(0.0, 8), (0.12, 16), (0.34, -22), (0.5, -10), (0.8, 8), (0.92, 12)]),
     "toe": _periodic([(0.0, 0), (0.3, 15), (0.4, 10), (0.6, 0)]),
 }
 _DUTY = {WALK: 0.62, RUN: 0.36}
 _DOUBLE = {WALK: 0.12, RUN: 0.05}  # cross-fade of the contact weights at foot strike and toe-off
+HEEL_BACK = 0.05
+"""Distance (m) of the virtual heel behind the ankle (:func:`heel_positions`)."""
+_PLANT_RAMP = 0.2  # s, fade of the footprint correction out of contact into the swing
+_PLANT_LEASH = 0.1  # m, how far the leg IK may pull a foot back onto its footprint
+_ROOT_SMOOTH = 0.05  # s, Gaussian smoothing of the stance-driven pelvis path (the body's inertia)
 
 
 def _smootherstep(u: np.ndarray) -> np.ndarray:
@@ -626,6 +635,149 @@ def _drive_root(q_feet: np.ndarray, yaw: np.ndarray, w: np.ndarray, fps: float) 
     return np.concatenate([np.zeros((1, 2)), np.cumsum(step, 0)], 0)
 
 
+def heel_positions(global_poses: torch.Tensor | np.ndarray, skeleton: Skeleton | None = None) -> np.ndarray:
+    """World positions of the two virtual heels (left, right), the feet's rear contact points.
+
+    SMPL-22 has no heel joint; the heel is :data:`HEEL_BACK` metres behind the ankle, level with the
+    foot joint in the rest pose (a flat foot touches the floor with heel and ball), carried by the ankle.
+    global_poses: shape=[..., 22, 4, 4] (e.g. ``MotionSequence.global_poses()``) -> shape=[..., 2, 3] float64
+    """
+    G = np.asarray(global_poses, dtype=np.float64)
+    off = (skeleton or Skeleton.smpl_mean()).offsets.numpy()
+    out = []
+    for a, f in zip(_ANKLE, _TOE, strict=True):
+        heel = np.array([0.0, off[f, 1], -HEEL_BACK])
+        out.append(G[..., a, :3, :3] @ heel + G[..., a, :3, 3])
+    return np.stack(out, -2)
+
+
+def _floor_points(G: np.ndarray, skeleton: Skeleton) -> np.ndarray:
+    """Heights of the points that can touch the floor (heels, foot joints): [T, 4]."""
+    return np.concatenate([heel_positions(G, skeleton)[..., 1], G[:, list(_TOE), 1, 3]], -1)
+
+
+def _minimal_rotation(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Smallest rotation taking direction u onto direction v (Rodrigues): [..., 3] x2 -> [..., 3, 3]."""
+    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+    v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    axis = np.cross(u, v)
+    sin = np.linalg.norm(axis, axis=-1)
+    cos = np.clip((u * v).sum(-1), -1.0, 1.0)
+    k = axis / np.maximum(sin, 1e-12)[..., None]
+    K = np.zeros(u.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    ang = np.arctan2(sin, cos)[..., None, None]
+    return np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * (K @ K)
+
+
+def _contact_offsets(toe_xz: np.ndarray, contact: np.ndarray, weight: np.ndarray, fps: float) -> np.ndarray:
+    """Horizontal correction that keeps a foot on its footprint while it is in contact.
+
+    toe_xz: [T, 2] world position of the foot joint; contact: [T] bool; weight: [T] its contact weight.
+    The footprint is where the foot is when it first carries its full weight in a contact interval; the
+    foot stays there for the whole interval (loading response and push-off included) unless the pose
+    would pull it more than :data:`_PLANT_LEASH` metres away (long blends between activities): then it is
+    dragged along (a soft leash, smooth in time). Outside contact the correction fades in and out over up
+    to :data:`_PLANT_RAMP` seconds (half the swing when the swing is shorter). -> [T, 2], ``footprint - toe_xz``
+    """
+    T = len(contact)
+    delta = np.zeros((T, 2))
+    edges = np.diff(np.r_[0, contact.astype(np.int8), 0])
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # contact in [start, end)
+    if len(starts) == 0:
+        return delta
+    c = _PLANT_LEASH
+    step = np.diff(toe_xz, axis=0).tolist()  # plain floats: this loop runs once per contact frame
+    for a, b in zip(starts, ends, strict=True):
+        wa = weight[a:b]
+        k0 = a + int(np.argmax(wa >= wa.max() - 1e-3))
+        for sign, order in ((1, range(k0 + 1, b)), (-1, range(k0 - 1, a - 1, -1))):
+            dx = dz = 0.0
+            for t in order:
+                m = step[t - 1] if sign > 0 else step[t]
+                dx, dz = dx - sign * m[0], dz - sign * m[1]  # footprint held still
+                shrink = (1.0 + ((dx * dx + dz * dz) / (c * c)) ** 4) ** -0.125  # soft leash
+                dx, dz = dx * shrink, dz * shrink
+                delta[t] = dx, dz
+    frames = np.arange(T)
+    far = 10**9
+    gaps = zip([-far, *ends], [*starts, far], strict=True)
+    for g, (e, st) in enumerate(gaps):
+        lo, hi = max(e, 0), min(st, T)
+        if hi <= lo:
+            continue
+        f = frames[lo:hi]
+        ramp = max(min(_PLANT_RAMP * fps, 0.5 * (st - e + 1)), 1.0)
+        acc = np.zeros((hi - lo, 2))
+        if g > 0:
+            acc += (1 - _smootherstep((f - (e - 1)) / ramp))[:, None] * delta[e - 1]
+        if g < len(starts):
+            acc += (1 - _smootherstep((st - f) / ramp))[:, None] * delta[st]
+        delta[lo:hi] = acc
+    return delta
+
+
+def _plant_feet(
+    local: np.ndarray,
+    root: np.ndarray,
+    contact: np.ndarray,
+    weight: np.ndarray,
+    flight: np.ndarray,
+    skeleton: Skeleton,
+    fps: float,
+) -> np.ndarray:
+    """Two-bone leg IK (hip and knee; the foot keeps its world orientation) so that each foot joint stays on
+    its footprint during contact (:func:`_contact_offsets`). Heights do not change.
+
+    local: [T, 22, 3, 3] (pelvis already in the world); root: [T, 3] (its height is updated in place so
+    the lowest floor point stays at ``flight`` [T]); contact: [T, 2] bool; weight: [T, 2] contact
+    weights -> new local rotations
+    """
+    local, root = local.copy(), root  # root's height is updated in place
+    off = skeleton.offsets.numpy()
+    G = forward_kinematics(torch.from_numpy(local), torch.from_numpy(root), skeleton).numpy()
+    footprint = [
+        G[:, f, [0, 2], 3] + _contact_offsets(G[:, f, [0, 2], 3], contact[:, s], weight[:, s], fps)
+        for s, f in enumerate(_TOE)
+    ]
+    for it in range(3):  # the knee's hinge is not exactly perpendicular to the leg: a second pass converges
+        if it:
+            G = forward_kinematics(torch.from_numpy(local), torch.from_numpy(root), skeleton).numpy()
+        for s in (0, 1):
+            h, k, a, f = _HIP[s], _KNEE[s], _ANKLE[s], _TOE[s]
+            d = footprint[s] - G[:, f, [0, 2], 3]
+            move = np.abs(d).max(1) > 1e-7
+            if not move.any():
+                continue
+            H, K, A = G[:, h, :3, 3], G[:, k, :3, 3], G[:, a, :3, 3]
+            target = A.copy()
+            target[:, [0, 2]] += d
+            l1, l2 = np.linalg.norm(off[k]), np.linalg.norm(off[a])
+            # a soft cap below full extension, so an unreachable target does not snap the knee straight
+            reach = 0.999 * (l1 + l2)
+            dist = reach - np.logaddexp(0.0, 400.0 * (reach - np.linalg.norm(target - H, axis=1))) / 400.0
+            dist = np.maximum(dist, abs(l1 - l2) + 1e-4)
+            cur = np.arccos(np.clip(((H - K) * (A - K)).sum(1) / (l1 * l2), -1, 1))  # interior knee angle
+            want = np.arccos(np.clip((l1**2 + l2**2 - dist**2) / (2 * l1 * l2), -1, 1))
+            flex = np.arcsin(np.clip(local[:, k, 2, 1], -1, 1))  # current flexion (pure hinge about x)
+            dflex = np.maximum(cur - want, -flex)  # never hyperextend
+            dflex = np.where(move, dflex, 0.0)
+            R_knee = local[:, k] @ _rot(0, dflex)
+            R_hip_g = G[:, h, :3, :3]
+            A_new = H + np.einsum("tij,tj->ti", R_hip_g, off[k] + np.einsum("tij,j->ti", R_knee, off[a]))
+            R_delta = _minimal_rotation(A_new - H, target - H)
+            R_delta[~move] = np.eye(3)
+            R_hip_g_new = R_delta @ R_hip_g
+            local[:, h] = np.swapaxes(G[:, 0, :3, :3], -1, -2) @ R_hip_g_new
+            local[:, k] = R_knee
+            local[:, a] = np.swapaxes(R_hip_g_new @ R_knee, -1, -2) @ G[:, a, :3, :3]  # foot keeps its pose
+    # where a leg could not reach, its foot rose: put the lowest floor point back
+    G = forward_kinematics(torch.from_numpy(local), torch.from_numpy(root), skeleton).numpy()
+    root[:, 1] -= _floor_points(G, skeleton).min(1) - flight
+    return local
+
+
 def generate_sequence(
     duration_s: float,
     seed: int,
@@ -681,20 +833,29 @@ def generate_sequence(
     tracks = [_gait(s, t, phase, fps) if s.activity in (WALK, RUN) else _stand_like(s, t, fps) for s in segs]
     active = np.argmax(W, 1)
     angles = sum(W[:, i, None, None] * tr.angles for i, tr in enumerate(tracks))
+    # per-person style, the same for both sides (keeps the left/right ambiguity): unlocked knees (the
+    # ankle dorsiflexes as much, so the feet stay flat) and more bent elbows; own stream, so the
+    # activity plan does not depend on it
+    knee_bend, elbow_bend = np.random.default_rng([int(seed), 0x57]).uniform([0.0, 0.0], [9.0, 15.0]) * _D
+    for s in (0, 1):
+        angles[:, _KNEE[s], 0] += knee_bend
+        angles[:, _ANKLE[s], 0] -= knee_bend
+        angles[:, _ELBOW[s], 1] -= (1 if s == 0 else -1) * elbow_bend
     cw = sum(W[:, i, None] * tr.contact_w for i, tr in enumerate(tracks))
     contact = sum(W[:, i, None] * tr.contact for i, tr in enumerate(tracks)) > 0.5
     flight = sum(W[:, i] * tr.flight for i, tr in enumerate(tracks))
     yaw_rate = sum(W[:, i] * tr.yaw_rate for i, tr in enumerate(tracks))
 
     local = angles_to_rotations(angles)  # [T, 22, 3, 3], pelvis relative to the heading
-    rel = forward_kinematics(torch.from_numpy(local), torch.zeros(T, 3, dtype=torch.float64), skeleton)[
-        ..., :3, 3
-    ].numpy()  # [T, 22, 3], pelvis at the origin, heading frame
+    G0 = forward_kinematics(torch.from_numpy(local), torch.zeros(T, 3, dtype=torch.float64), skeleton).numpy()
+    rel = G0[..., :3, 3]  # [T, 22, 3], pelvis at the origin, heading frame
     yaw = rng.uniform(0, 2 * np.pi) + np.concatenate([[0.0], np.cumsum(yaw_rate[:-1])]) / fps
     xz = _drive_root(rel[:, list(_TOE)], yaw, cw, fps) + rng.uniform(-1.0, 1.0, size=2)
-    height = -rel[:, list(_FOOT_JOINTS), 1].min(1) + flight
+    xz = gaussian_filter1d(xz, _ROOT_SMOOTH * fps, axis=0, mode="nearest")
+    height = -_floor_points(G0, skeleton).min(1) + flight
     root = np.stack([xz[:, 0], height, xz[:, 1]], 1)
     local[:, 0] = _rot(1, yaw) @ local[:, 0]
+    local = _plant_feet(local, root, contact, cw, flight, skeleton, fps)
 
     vel = np.gradient(xz, axis=0) * fps
     speed = gaussian_filter1d(np.linalg.norm(vel, axis=1), 0.15 * fps, mode="nearest")

@@ -31,6 +31,9 @@ __all__ = [
     "joint_angles",
     "hinge_angles",
     "foot_skating",
+    "WINDOW_FEATURE_GROUPS",
+    "DEFAULT_WINDOW_FEATURE_GROUPS",
+    "window_feature_names",
     "window_features",
     "two_sample_accuracy",
 ]
@@ -137,39 +140,101 @@ def _heading_frame(x: np.ndarray) -> np.ndarray:
     return rel @ R
 
 
-def window_features(positions, fps: float, window: int = 32, stride: int = 16) -> np.ndarray:
+WINDOW_FEATURE_GROUPS: tuple[str, ...] = (
+    "pose_mean",
+    "pose_std",
+    "joint_speed",
+    "hinge",
+    "pelvis_speed",
+    "acceleration",
+)
+"""Feature groups of :func:`window_features`, in column order:
+
+* ``pose_mean`` (66): mean joint position in the window's heading frame (heights absolute, horizontal
+  relative to the pelvis): posture, pelvis height;
+* ``pose_std`` (66): standard deviation of the same: movement amplitude, idle variability;
+* ``joint_speed`` (66): per-joint speed mean, std and 90th percentile;
+* ``hinge`` (18): knee, elbow and hip flexion mean, std and range;
+* ``pelvis_speed`` (2): mean and std of the horizontal pelvis speed;
+* ``acceleration`` (44): per-joint mean and 90th percentile of the acceleration magnitude (second
+  differences): high-frequency content such as marker noise and tremor.
+"""
+
+DEFAULT_WINDOW_FEATURE_GROUPS: tuple[str, ...] = WINDOW_FEATURE_GROUPS[:5]
+"""The groups :func:`window_features` uses by default (the 218 features of the original measurement)."""
+
+
+def window_feature_names(groups: Sequence[str] = DEFAULT_WINDOW_FEATURE_GROUPS) -> list[str]:
+    """Names of :func:`window_features`' columns for ``groups``, ``"group/statistic/joint[/axis]"``."""
+    from hmdlib.skeleton import JOINT_NAMES
+
+    _check_groups(groups)
+    out: list[str] = []
+    for g in WINDOW_FEATURE_GROUPS:
+        if g not in groups:
+            continue
+        if g in ("pose_mean", "pose_std"):
+            out += [f"{g}/{j}/{a}" for j in JOINT_NAMES for a in "xyz"]
+        elif g == "joint_speed":
+            out += [f"{g}/{st}/{j}" for st in ("mean", "std", "p90") for j in JOINT_NAMES]
+        elif g == "hinge":
+            out += [f"{g}/{st}/{h}" for st in ("mean", "std", "range") for h in HINGES]
+        elif g == "pelvis_speed":
+            out += [f"{g}/mean", f"{g}/std"]
+        else:
+            out += [f"{g}/{st}/{j}" for st in ("mean", "p90") for j in JOINT_NAMES]
+    return out
+
+
+def _check_groups(groups: Sequence[str]) -> None:
+    bad = [g for g in groups if g not in WINDOW_FEATURE_GROUPS]
+    if bad or not groups:
+        raise MotionDataError(f"groups: unknown or empty {bad or groups}; known: {WINDOW_FEATURE_GROUPS}")
+
+
+def window_features(
+    positions,
+    fps: float,
+    window: int = 32,
+    stride: int = 16,
+    groups: Sequence[str] = DEFAULT_WINDOW_FEATURE_GROUPS,
+) -> np.ndarray:
     """Per-window summary features for :func:`two_sample_accuracy`, shape [N, F].
 
-    For each window of ``window`` frames: joint heights and pelvis-relative horizontal positions in the
-    window's heading frame (mean, std), joint speeds (mean, std, 90th percentile), hinge angles (mean, std,
-    range) and the pelvis's horizontal speed. Invariant to where the motion happens and which way it faces.
+    For each window of ``window`` frames, the :data:`WINDOW_FEATURE_GROUPS` named in ``groups`` (columns in
+    the order of :data:`WINDOW_FEATURE_GROUPS`, names from :func:`window_feature_names`): joint heights and
+    pelvis-relative horizontal positions in the window's heading frame (mean, std), joint speeds (mean,
+    std, 90th percentile), hinge angles (mean, std, range), the pelvis's horizontal speed and, if asked,
+    acceleration magnitudes. Invariant to where the motion happens and which way it faces.
     """
     x = _positions(positions)
+    _check_groups(groups)
     T = x.shape[0]
     if T < window:
-        return np.zeros((0, 0))
+        return np.zeros((0, len(window_feature_names(groups))))
     feats = []
     for s in range(0, T - window + 1, stride):
         w = _heading_frame(x[s : s + window])
-        rel = w - w[:, :1] * np.array([1.0, 0.0, 1.0])
-        sp = np.linalg.norm(np.diff(w, axis=0), axis=-1) * fps
-        ha = np.stack(list(hinge_angles(w).values()), 1)
-        pel = np.linalg.norm(np.diff(w[:, 0, [0, 2]], axis=0), axis=-1) * fps
-        feats.append(
-            np.concatenate(
-                [
-                    rel.mean(0).ravel(),
-                    rel.std(0).ravel(),
-                    sp.mean(0),
-                    sp.std(0),
-                    np.quantile(sp, 0.9, axis=0),
-                    ha.mean(0),
-                    ha.std(0),
-                    np.ptp(ha, axis=0),
-                    [pel.mean(), pel.std()],
-                ]
-            )
-        )
+        parts = []
+        if "pose_mean" in groups or "pose_std" in groups:
+            rel = w - w[:, :1] * np.array([1.0, 0.0, 1.0])
+            if "pose_mean" in groups:
+                parts.append(rel.mean(0).ravel())
+            if "pose_std" in groups:
+                parts.append(rel.std(0).ravel())
+        if "joint_speed" in groups:
+            sp = np.linalg.norm(np.diff(w, axis=0), axis=-1) * fps
+            parts += [sp.mean(0), sp.std(0), np.quantile(sp, 0.9, axis=0)]
+        if "hinge" in groups:
+            ha = np.stack(list(hinge_angles(w).values()), 1)
+            parts += [ha.mean(0), ha.std(0), np.ptp(ha, axis=0)]
+        if "pelvis_speed" in groups:
+            pel = np.linalg.norm(np.diff(w[:, 0, [0, 2]], axis=0), axis=-1) * fps
+            parts.append([pel.mean(), pel.std()])
+        if "acceleration" in groups:
+            acc = np.linalg.norm(np.diff(w, 2, axis=0), axis=-1) * fps**2
+            parts += [acc.mean(0), np.quantile(acc, 0.9, axis=0)]
+        feats.append(np.concatenate(parts))
     return np.asarray(feats)
 
 

@@ -11,6 +11,7 @@ from hmdlib.data.synthetic import (
     JOINT_ANGLE_LIMITS_DEG,
     generate_dataset,
     generate_sequence,
+    heel_positions,
     mirror_angles,
 )
 from hmdlib.errors import ConfigError
@@ -137,9 +138,10 @@ def test_feet_plant_without_sinking(mixed):
         run = (seq.factors["activity"] == ACTIVITY_NAMES.index("run")).astype(float)
         near_run = np.convolve(run, np.ones(2 * int(BLEND_SECONDS * seq.fps) + 1), mode="same") > 0
         no_flight = ~near_run
-        assert (
-            feet.min(1).values[torch.as_tensor(no_flight)] < 0.002
-        ).all()  # lowest foot joint on the floor
+        heels = torch.as_tensor(heel_positions(seq.global_poses().double())[..., 1])
+        floor_points = torch.cat([heels, x[:, [10, 11], 1]], 1)  # virtual heels and foot joints
+        assert floor_points.min() >= -0.002
+        assert (floor_points.min(1).values[torch.as_tensor(no_flight)].abs() < 0.002).all()  # on the floor
         # the stance foot of a walk in single support, and both feet while standing, do not slide
         f = seq.factors
         v = (x[1:, :, [0, 2]] - x[:-1, :, [0, 2]]).norm(dim=-1) * seq.fps  # [T-1, 22]
@@ -178,7 +180,11 @@ def test_arm_swing_follows_the_gait_phase():
     r = np.corrcoef(wrist_fwd.numpy(), ankle_fwd.numpy())[0, 1]
     assert r < -0.5  # left hand forward when the left foot is back
     # head bob has twice the stride frequency: its spectrum peaks at 2 x cadence
-    h = x[:, 15, 1].numpy() - x[:, 15, 1].numpy().mean()
+    h = x[:, 15, 1].numpy()
+    k = int(seq.fps)  # remove the slow trend (step length varies over seconds) around the bob
+    h = (h - np.convolve(np.pad(h, k // 2, mode="edge"), np.ones(k) / k, mode="same")[k // 2 : -(k // 2)])[
+        k:-k
+    ]
     spec = np.abs(np.fft.rfft(h))
     freqs = np.fft.rfftfreq(len(h), 1 / seq.fps)
     cadence = np.median(np.diff(np.unwrap(2 * np.pi * seq.factors["phase"]))) * seq.fps / (2 * np.pi)
