@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from hmdlib.data.preprocess import canonical_transforms
 from hmdlib.errors import CheckpointError, ConfigError
 from hmdlib.geometry import se3
 from hmdlib.models import HmdVAE, StreamingPredictor, build_model, predict
@@ -123,7 +124,7 @@ def test_frozen_decoder_must_come_from_setting_0(data, tmp_path):
 def test_predict_every_frame(setting, data):
     model = build_model(tiny_config(setting))
     test = data.test.subset(torch.arange(3))
-    out = predict(model, test, mode="mean", batch_size=2)
+    out = predict(model, test, mode="mean", batch_size=2, canonicalize="window")
     assert out.shape == (3, 64, 22, 4, 4)
     # frame t of window i, recomputed by hand from its own inputs
     batch = test.batch(torch.arange(3))
@@ -140,13 +141,39 @@ def test_predict_every_frame(setting, data):
 def test_predict_pads_the_first_frames_by_repeating_the_first(data):
     model = build_model(tiny_config(2))
     test = data.test.subset(torch.arange(2))
-    out = predict(model, test)
+    out = predict(model, test, canonicalize="window")
     hh = test.batch(torch.arange(2)).head_and_hands_features().flatten(-2)
     t = 3
     x = torch.cat([hh[:, :1].expand(2, 15 - t, 36), hh[:, : t + 1]], 1)
     with torch.no_grad():
         expected = model.decode(model.encode_features(x).loc)
     torch.testing.assert_close(out[:, t], expected, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("setting", [0, 1, 2])
+def test_predict_feeds_each_frame_in_its_own_canonical_frame(setting, data):
+    """Frame t is generated as in training: inputs (and history) in the canonical frame of t, mapped back."""
+    model = build_model(tiny_config(setting))
+    test = data.test.subset(torch.arange(2))
+    out = predict(model, test, batch_size=1)
+    poses = test.batch(torch.arange(2)).global_poses
+    t = 40
+    C = canonical_transforms(poses[:, t], test.frame, test.keep_height)  # [2, 4, 4]
+    if setting == 0:
+        x = se3.to_features(C[:, None] @ poses[:, t]).flatten(-2)
+    else:
+        frames = slice(t - 15, t + 1) if setting == 2 else slice(t, t + 1)
+        hh = C[:, None, None] @ poses[:, frames][:, :, list(HEAD_AND_HANDS)]
+        x = se3.to_features(hh).flatten(-2)
+        x = x if setting == 2 else x[:, 0]
+    with torch.no_grad():
+        expected = se3.inverse(C)[:, None] @ model.decode(model.encode_features(x).loc)
+    torch.testing.assert_close(out[:, t], expected, atol=1e-4, rtol=1e-4)
+    # the last frame is already in its own frame: both framings agree there
+    window = predict(model, test, canonicalize="window")
+    torch.testing.assert_close(out[:, -1], window[:, -1], atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="canonicalize"):
+        predict(model, test, canonicalize="world")
 
 
 def test_predict_samples(data):
@@ -164,7 +191,7 @@ def test_predict_samples(data):
 def test_streaming_matches_predict(setting, data):
     model = build_model(tiny_config(setting))
     test = data.test.subset(torch.arange(1))
-    expected = predict(model, test)[0]
+    expected = predict(model, test, canonicalize="window")[0]  # the stream is in one fixed frame
     poses = test.batch(torch.arange(1)).global_poses[0]
     stream = StreamingPredictor(model)
     got = torch.stack([stream.step(poses[t, list(HEAD_AND_HANDS)]) for t in range(30)])
