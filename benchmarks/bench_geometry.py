@@ -6,8 +6,12 @@ FK: :func:`hmdlib.skeleton.forward_kinematics` against :func:`forward_kinematics
 per joint) and against the tree walked by depth level (the previous implementation, kept here for the
 comparison). SO(3) log: :func:`hmdlib.geometry.so3.log` against a per-element Python loop over scipy's
 ``Rotation.from_matrix(R).as_rotvec()``. float32 inputs, CPU. Each figure is the median over repeated
-rounds of ``torch.utils.benchmark.Timer.timeit``, the candidates interleaved round by round. Total run
-time is about 20 s.
+rounds of ``torch.utils.benchmark.Timer.timeit``, the candidates interleaved round by round. Also the
+loss primitives with their previous implementations as references: :func:`so3.squared_geodesic_angle`
+(trace and skew part) against ``|log(A^T B)|^2`` through the quaternion, :func:`so3.rotation_6d_to_matrix`
+(written out) against :func:`roma.special_gramschmidt`, and the decoder's by-level kinematics
+(:class:`hmdlib.models.kinematics.LevelKinematics`) against :func:`forward_kinematics`, forward +
+backward, at 22 joints x batch. Total run time is about 30-40 s.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import os
 import platform
 import statistics
 
+import roma
 import torch
 from scipy.spatial.transform import Rotation
 from torch.utils import benchmark
@@ -97,6 +102,40 @@ def main() -> None:
         torch.testing.assert_close(so3.log(Rs).double(), log_naive(Rs), atol=1e-5, rtol=0)
         t_lib, t_ref = _interleaved_medians([so3.log, log_naive], (Rs,), **timing)
         row("SO(3) log vs scipy loop", B, t_lib, t_ref)
+
+    from hmdlib.models.kinematics import LevelKinematics
+
+    level_fk = LevelKinematics(Skeleton.smpl_mean())
+
+    def backward_of(fn):
+        def run(*args):
+            args = [a.detach().requires_grad_() for a in args]
+            out = fn(*args)
+            out.backward(torch.ones_like(out))
+
+        return run
+
+    def sq_angle_previous(A, B):
+        phi = so3.log(A.transpose(-1, -2) @ B)
+        return (phi * phi).sum(-1)
+
+    def gs_previous(x):
+        return roma.special_gramschmidt(torch.stack([x[..., :3], x[..., 3:]], -1))
+
+    for B in (256, 4096):
+        A, Bm = so3.uniform((B, 22), generator=gen), so3.uniform((B, 22), generator=gen)
+        fns = [backward_of(so3.squared_geodesic_angle), backward_of(sq_angle_previous)]
+        t_lib, t_ref = _interleaved_medians(fns, (A, Bm), **timing)
+        row("theta^2 fwd+bwd vs quaternion log", B, t_lib, t_ref)
+        x = torch.randn(B, 22, 6, generator=gen)
+        fns = [backward_of(so3.rotation_6d_to_matrix), backward_of(gs_previous)]
+        t_lib, t_ref = _interleaved_medians(fns, (x,), **timing)
+        row("6D -> R fwd+bwd vs roma", B, t_lib, t_ref)
+        R = so3.exp(torch.randn(B, 22, 3, generator=gen))
+        root = torch.randn(B, 3, generator=gen)
+        fns = [backward_of(level_fk), backward_of(forward_kinematics)]
+        t_lib, t_ref = _interleaved_medians(fns, (R, root), **timing)
+        row("decoder FK fwd+bwd vs skeleton FK", B, t_lib, t_ref)
 
 
 if __name__ == "__main__":

@@ -1,32 +1,40 @@
 """Benchmarks of the models: training throughput and single-frame streaming latency.
 
-    .venv/bin/python benchmarks/bench_models.py            # full run (about a minute on 2 free cores)
-    .venv/bin/python benchmarks/bench_models.py --quick    # fewer repetitions
+    .venv/bin/python benchmarks/bench_models.py                # full run (a few minutes on 2 shared cores)
+    .venv/bin/python benchmarks/bench_models.py --quick        # fewer repetitions
+    .venv/bin/python benchmarks/bench_models.py --only streaming --rounds 5
 
 1. Training throughput of models 1 and 2 (d = 30, n = 3, hidden 256; windows of 16 frames) in windows/s,
-   batch 256 and 1024, 2 threads: one step = objective (Eq. 7, S = 1) + backward + Adam. Beside it a naive
-   reference: the same model with forward kinematics as 4x4 products joint by joint
-   (``forward_kinematics_naive``) and the likelihood as a Python loop over joints with
-   ``SE3ConcentratedGaussian``.
+   batch 256 and 1024, 2 threads: one step = objective (Eq. 7, S = 1) + backward + Adam. Three versions
+   of the same model, steps interleaved so that a change in machine load hits all three:
+   ``ours`` (the library), ``previous`` (the implementation before the fast paths, rebuilt here:
+   ``roma.special_gramschmidt``, joint-by-joint FK with 4x4 output, ``|log(R^T R')|^2`` through the
+   quaternion) and ``naive`` (as previous, with 4x4 FK products joint by joint and a Python loop over the
+   22 joints' likelihoods).
 2. Streaming latency of model 4 (batch 1, one thread), median and p99 in microseconds, target <= 200 us
    median: (a) naive: re-encode the whole 16-frame history each frame under ``no_grad``;
-   (b) :class:`hmdlib.models.StreamingPredictor` (``inference_mode``, cached per-frame embeddings);
-   (c) as (b) with the buffer -> pose function compiled by ``torch.jit.trace``.
+   (b) :class:`hmdlib.models.StreamingPredictor` (``inference_mode``, ring buffer of per-frame embeddings);
+   (c) ``StreamingPredictor(jit=True)`` (packed time-major conv stack, ``torch.jit.trace`` + ``freeze``).
+   Repeated in ``--rounds`` rounds (the candidates interleaved frame by frame); each round reports the
+   wall-clock median and p99 and the median *thread CPU time* (``time.thread_time_ns``), which leaves out
+   the time the thread waits for a core on a shared machine but not cache contention.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
+import roma
 import torch
 
 from hmdlib.data.windows import WindowBatch
-from hmdlib.geometry import SE3ConcentratedGaussian, so3
+from hmdlib.geometry import so3
 from hmdlib.models import StreamingPredictor, build_model
 from hmdlib.models.decoder import DecodedPose
-from hmdlib.objective import elbo_terms, kl_to_standard_normal, sample_latents
+from hmdlib.objective import elbo_terms, kl_to_standard_normal, sample_latents, se3_log_normalizer
 from hmdlib.skeleton import HEAD_AND_HANDS, forward_kinematics, forward_kinematics_naive
 from hmdlib.training import RunConfig
 
@@ -38,12 +46,22 @@ def random_batch(num_windows: int, length: int = 16, seed: int = 0) -> WindowBat
     return WindowBatch(forward_kinematics(local, root), local)
 
 
-class NaiveDecoder(torch.nn.Module):
-    """The same decoder, with 4x4 forward kinematics joint by joint."""
+def previous_6d_to_matrix(x):
+    return roma.special_gramschmidt(torch.stack([x[..., :3], x[..., 3:]], -1))
 
-    def __init__(self, decoder):
+
+def previous_squared_angle(A, B):
+    phi = so3.log(A.transpose(-1, -2) @ B)  # quaternion (Shepperd) route
+    return (phi * phi).sum(-1)
+
+
+class PreviousDecoder(torch.nn.Module):
+    """The same decoder as before the fast paths: roma Gram-Schmidt, joint-by-joint FK (or naive 4x4 FK)."""
+
+    def __init__(self, decoder, naive: bool):
         super().__init__()
         self.inner = decoder
+        self.fk = forward_kinematics_naive if naive else forward_kinematics
 
     @property
     def latent_dim(self):
@@ -52,76 +70,76 @@ class NaiveDecoder(torch.nn.Module):
     def forward(self, z):
         d = self.inner
         out = d.output(d.act(d.blocks(d.input(z))))
-        local = so3.rotation_6d_to_matrix((out[..., :132] + d.identity_6d).unflatten(-1, (22, 6)))
+        local = previous_6d_to_matrix((out[..., :132] + d.identity_6d).unflatten(-1, (22, 6)))
         root = out[..., 132:]
-        return DecodedPose(forward_kinematics_naive(local, root, d.skeleton), local, root)
+        return DecodedPose(self.fk(local, root, d.skeleton), local, root)
 
 
-def naive_elbo_loss(model, batch, beta):
+def previous_elbo_loss(model, batch, beta, generator, per_joint_loop: bool):
     q = model.encode(batch)
     target = model.targets(batch)
-    pred = model.decode(sample_latents(q, 1)[0])
-    log_lik = sum(
-        SE3ConcentratedGaussian(pred[..., j, :, :]).log_prob(target[..., j, :, :]) for j in range(22)
-    )
+    pred = model.decode(sample_latents(q, 1, generator)[0])
+    log_z = se3_log_normalizer()
+
+    def joint_log_lik(P, M):
+        t2 = ((P[..., :3, 3] - M[..., :3, 3]) ** 2).sum(-1)
+        return -0.5 * (t2 / 0.02**2 + previous_squared_angle(P[..., :3, :3], M[..., :3, :3]) / 0.1**2) - log_z
+
+    if per_joint_loop:
+        log_lik = sum(joint_log_lik(pred[..., j, :, :], target[..., j, :, :]) for j in range(22))
+    else:
+        log_lik = joint_log_lik(pred, target).sum(-1)
     return -(log_lik.mean() - beta * kl_to_standard_normal(q).mean())
 
 
-def time_training(setting: int, batch_size: int, steps: int) -> tuple[float, float]:
-    """(ours, naive) windows/s. Steps of the two alternate, so that a change in machine load hits both."""
+VERSIONS = ("ours", "previous", "naive")
+
+
+def time_training(setting: int, batch_size: int, steps: int) -> list[float]:
+    """Windows/s of ``VERSIONS``. Steps alternate, so that a change in machine load hits all of them."""
     config = RunConfig(setting=setting, latent_dim=30, num_blocks=3, device="cpu")
     batch = random_batch(batch_size)
     runners = []
-    for naive in (False, True):
+    for version in VERSIONS:
         model = build_model(config)
-        if naive:
-            model.decoder = NaiveDecoder(model.decoder)
+        if version != "ours":
+            model.decoder = PreviousDecoder(model.decoder, naive=version == "naive")
         opt = torch.optim.Adam(model.parameters(), lr=1e-4)
         g = torch.Generator().manual_seed(0)
 
-        def step(model=model, opt=opt, g=g, naive=naive):
-            loss = (
-                naive_elbo_loss(model, batch, 0.01) if naive else elbo_terms(model, batch, 0.01, 1, g)["loss"]
-            )
+        def step(model=model, opt=opt, g=g, version=version):
+            if version == "ours":
+                loss = elbo_terms(model, batch, 0.01, 1, g)["loss"]
+            else:
+                loss = previous_elbo_loss(model, batch, 0.01, g, per_joint_loop=version == "naive")
             opt.zero_grad()
             loss.backward()
             opt.step()
 
         step()  # warm-up
         runners.append(step)
-    times: list[list[float]] = [[], []]
+    times: list[list[float]] = [[] for _ in runners]
     for _ in range(steps):
         for i, step in enumerate(runners):
             t0 = time.perf_counter()
             step()
             times[i].append(time.perf_counter() - t0)
-    ours, naive = (batch_size / statistics.median(t) for t in times)  # median step: robust to a busy machine
-    return ours, naive
+    return [batch_size / statistics.median(t) for t in times]  # median step: robust to a busy machine
 
 
-def latencies(fn, frames, repeats: int) -> list[float]:
-    out = []
-    for i in range(repeats):
-        x = frames[i % len(frames)]
-        t0 = time.perf_counter_ns()
-        fn(x)
-        out.append((time.perf_counter_ns() - t0) / 1e3)
-    return out
+def summary(wall_us: list[float], cpu_us: list[float]) -> tuple[float, float, float]:
+    """(wall median, wall p99, thread-CPU median) in microseconds."""
+    wall = sorted(wall_us)
+    return statistics.median(wall), wall[min(len(wall) - 1, int(0.99 * len(wall)))], statistics.median(cpu_us)
 
 
-def summary(us: list[float]) -> tuple[float, float]:
-    us = sorted(us)
-    return statistics.median(us), us[min(len(us) - 1, int(0.99 * len(us)))]
-
-
-def bench_streaming(repeats: int) -> dict[str, tuple[float, float]]:
+def bench_streaming(repeats: int, rounds: int) -> dict[str, list[tuple[float, float, float]]]:
+    """Per candidate, one (median, p99, CPU median) per round; candidates interleaved frame by frame."""
     torch.set_num_threads(1)
     config = RunConfig(setting=4, latent_dim=30, num_blocks=3, device="cpu")
     model = build_model(config, load_decoder=False).eval()
     poses = random_batch(1, 64).global_poses[0][:, list(HEAD_AND_HANDS)]  # [64, 3, 4, 4]
     frames = [poses[t] for t in range(64)]
-    results = {}
-
     history: list[torch.Tensor] = []
 
     @torch.no_grad()
@@ -132,23 +150,34 @@ def bench_streaming(repeats: int) -> dict[str, tuple[float, float]]:
         h = torch.cat([history[0]] * (16 - len(history)) + history, 0)[None]
         return model.decode(model.encode_features(h).loc)[0]
 
-    stream = StreamingPredictor(model)
-    for _ in range(50):
-        naive(frames[0]), stream.step(frames[0])
-    results["naive (re-encode 16 frames, no_grad)"] = summary(latencies(naive, frames, repeats))
-    results["StreamingPredictor (inference_mode, cached history)"] = summary(
-        latencies(stream.step, frames, repeats)
+    stream, jitted, ref = (
+        StreamingPredictor(model),
+        StreamingPredictor(model, jit=True),
+        StreamingPredictor(model),
     )
-
-    jitted = StreamingPredictor(model, jit=True)
-    for _ in range(50):
-        jitted.step(frames[0])
-    ref = StreamingPredictor(model)
-    jitted.reset()
-    check = all(torch.allclose(jitted.step(f), ref.step(f), atol=1e-4) for f in frames[:20])
-    results[f"StreamingPredictor(jit=True) (matches eager: {check})"] = summary(
-        latencies(jitted.step, frames, repeats)
-    )
+    check = all(torch.allclose(jitted.step(f), ref.step(f), atol=1e-5) for f in frames * 2)
+    candidates = {
+        "naive (re-encode 16 frames, no_grad)": naive,
+        "StreamingPredictor (inference_mode, ring buffer)": stream.step,
+        f"StreamingPredictor(jit=True) (matches eager: {check})": jitted.step,
+    }
+    for fn in candidates.values():
+        for f in frames:
+            fn(f)  # warm-up
+    results: dict[str, list[tuple[float, float, float]]] = {name: [] for name in candidates}
+    for _ in range(rounds):
+        wall: dict[str, list[float]] = {name: [] for name in candidates}
+        cpu: dict[str, list[float]] = {name: [] for name in candidates}
+        for i in range(repeats):
+            x = frames[i % len(frames)]
+            for name, fn in candidates.items():
+                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+                fn(x)
+                c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+                wall[name].append((t1 - t0) / 1e3)
+                cpu[name].append((c1 - c0) / 1e3)
+        for name in candidates:
+            results[name].append(summary(wall[name], cpu[name]))
     return results
 
 
@@ -157,24 +186,41 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--only", choices=("training", "streaming"), default=None)
+    parser.add_argument("--rounds", type=int, default=3, help="streaming measurement rounds")
     args = parser.parse_args()
     steps = 2 if args.quick else 5
     repeats = 300 if args.quick else 2000
+    print(f"torch {torch.__version__}, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
 
-    torch.set_num_threads(2)
-    print("Training throughput (windows of 16 frames per second; d=30, n=3, 2 threads)")
-    print(f"{'model':>6} {'batch':>6} {'ours':>10} {'naive':>10} {'ratio':>7}")
-    for setting in (1, 2):
-        for batch_size in (256, 1024):
-            ours, naive = time_training(setting, batch_size, steps)
-            print(f"{setting:>6} {batch_size:>6} {ours:>10.0f} {naive:>10.0f} {ours / naive:>6.2f}x")
+    if args.only in (None, "training"):
+        torch.set_num_threads(2)
+        print("Training throughput (windows of 16 frames per second; d=30, n=3, 2 threads)")
+        print(
+            f"{'model':>6} {'batch':>6} {'ours':>8} {'previous':>9} {'naive':>8} {'vs prev':>8} {'vs naive':>9}"
+        )
+        for setting in (1, 2):
+            for batch_size in (256, 1024):
+                ours, prev, naive = time_training(setting, batch_size, steps)
+                print(
+                    f"{setting:>6} {batch_size:>6} {ours:>8.0f} {prev:>9.0f} {naive:>8.0f} "
+                    f"{ours / prev:>7.2f}x {ours / naive:>8.2f}x"
+                )
 
-    print("\nStreaming inference, model 4, batch 1, 1 thread (microseconds per frame)")
-    results = bench_streaming(repeats)
-    base = next(iter(results.values()))[0]
-    for name, (median, p99) in results.items():
-        print(f"  {name:<55} median {median:7.0f}  p99 {p99:7.0f}  speed-up {base / median:5.2f}x")
-    print("  target: median <= 200 us")
+    if args.only in (None, "streaming"):
+        print(
+            f"\nStreaming inference, model 4, batch 1, 1 thread (microseconds per frame), {args.rounds} rounds"
+        )
+        results = bench_streaming(repeats, args.rounds)
+        base = min(r[0] for r in next(iter(results.values())))
+        for name, rows in results.items():
+            medians = [r[0] for r in rows]
+            print(
+                f"  {name:<56} median best {min(medians):6.0f} (rounds {min(medians):.0f}-{max(medians):.0f})"
+                f"  p99 best {min(r[1] for r in rows):6.0f}  CPU-time median best {min(r[2] for r in rows):5.0f}"
+                f"  speed-up {base / min(medians):5.2f}x"
+            )
+        print(f"  target: median <= 200 us; load average now {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -174,22 +174,56 @@ def adjoint(R: Tensor) -> Tensor:
     return R
 
 
+def _trace_and_skew(A: Tensor, B: Tensor | None) -> tuple[Tensor, Tensor]:
+    """``x = tr(A^T B) - 1 = 2 cos(theta)`` and ``y^2 = |vee(M - M^T)|^2 = 4 sin^2(theta)``, M = A^T B.
+
+    Without forming M: ``tr(A^T B) = sum(A * B)`` and ``vee(M - M^T) = -sum_k cross(A[k, :], B[k, :])``
+    (the sign is irrelevant under the norm). A, B: [..., 3, 3] (broadcast) -> ([...], [...])
+    """
+    if B is None:
+        x = A.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0
+        v = torch.stack(
+            [A[..., 2, 1] - A[..., 1, 2], A[..., 0, 2] - A[..., 2, 0], A[..., 1, 0] - A[..., 0, 1]], -1
+        )
+    else:
+        A, B = torch.broadcast_tensors(A, B)
+        x = (A * B).sum((-1, -2)) - 1.0
+        v = torch.linalg.cross(A, B, dim=-1).sum(-2)
+    return x, (v * v).sum(-1)
+
+
 def geodesic_angle(A: Tensor, B: Tensor | None = None) -> Tensor:
     """Angle in ``[0, pi]`` of ``A^T B`` (of ``A`` when ``B`` is None): the bi-invariant geodesic distance.
 
+    ``theta = atan2(|vee(M - M^T)|, tr(M) - 1)``, accurate over the whole range (no arccos).
     Not differentiable at 0 (it is a norm); use :func:`squared_geodesic_angle` in losses.
     A, B: [..., 3, 3] -> [...]
     """
-    rel = A if B is None else inverse(A) @ B
-    q = matrix_to_quaternion(rel)
-    return 2.0 * torch.atan2(torch.linalg.vector_norm(q[..., :3], dim=-1), q[..., 3])
+    x, y2 = _trace_and_skew(A, B)
+    return torch.atan2(torch.sqrt(y2), x)
 
 
 def squared_geodesic_angle(A: Tensor, B: Tensor | None = None) -> Tensor:
-    """``theta(A^T B)^2``, smooth everywhere with a finite gradient (zero at A = B). [..., 3, 3] -> [...]"""
-    rel = A if B is None else inverse(A) @ B
-    phi = log(rel)
-    return (phi * phi).sum(-1)
+    """``theta(A^T B)^2``, smooth away from pi with a finite gradient everywhere (zero at A = B).
+
+    From the trace and the skew part of ``M = A^T B`` (:func:`_trace_and_skew`), ``theta = atan2(y, x)``
+    with ``x = 2 cos(theta)``, ``y = 2 sin(theta)``, without the quaternion (about 3x faster than
+    ``|log(A^T B)|^2``, its test oracle). Near 0 (``y^2 / x^2`` below :func:`small_angle_threshold`) it
+    uses the series ``theta^2 = u^2 (1 - u^2/3 + u^4/5)^2``, ``u^2 = y^2 / x^2``, which is polynomial in
+    the entries, so the gradient is exact (zero at A = B). At theta = pi exactly (``y = 0``, ``x < 0``),
+    where theta^2 has no derivative, ``y`` is clamped at a tiny value so the gradient stays finite.
+
+    A, B: [..., 3, 3] (broadcast) -> [...]
+    """
+    x, y2 = _trace_and_skew(A, B)
+    tiny = torch.finfo(x.dtype).tiny
+    x2 = x * x
+    small = (x > 0) & (y2 < small_angle_threshold(x.dtype) * x2)
+    # both branches on safe inputs, so that neither produces NaN gradients (jaxlie's double-where)
+    u2 = y2 / torch.where(small, x2, torch.ones_like(x2))
+    series = u2 * (1.0 - u2 / 3.0 + u2 * u2 / 5.0) ** 2
+    theta = torch.atan2(torch.sqrt(torch.where(small, torch.ones_like(y2), y2).clamp_min(tiny)), x)
+    return torch.where(small, series, theta * theta)
 
 
 def axis_angle_to_matrix(axis_angle: Tensor) -> Tensor:
@@ -206,14 +240,20 @@ def rotation_6d_to_matrix(x: Tensor) -> Tensor:
     """Zhou et al. (2019) continuous 6D representation -> rotation by Gram-Schmidt.
 
     ``x = [a1, a2]``: ``b1 = a1/|a1|``, ``b2 = normalise(a2 - (b1.a2) b1)``, ``b3 = b1 x b2``,
-    ``R = [b1 b2 b3]`` (columns). Uses :func:`roma.special_gramschmidt`.
+    ``R = [b1 b2 b3]`` (columns). Written out (about 2x faster than :func:`roma.special_gramschmidt`,
+    its test oracle, whose strided ``vector_norm`` dominates). NaN-safe: a zero column (degenerate input,
+    where Gram-Schmidt is undefined) gives a zero column and finite gradients instead of NaN.
 
     x: shape=[..., 6] -> shape=[..., 3, 3]
     """
     if x.shape[-1] != 6:
         raise ValueError(f"rotation_6d_to_matrix: last dimension must be 6, got shape {tuple(x.shape)}")
-    cols = torch.stack([x[..., :3], x[..., 3:]], -1)  # [..., 3, 2]
-    return roma.special_gramschmidt(cols)
+    tiny = torch.finfo(x.dtype).tiny
+    a1, a2 = x[..., :3], x[..., 3:]
+    b1 = a1 * torch.rsqrt((a1 * a1).sum(-1, keepdim=True).clamp_min(tiny))
+    u = a2 - (b1 * a2).sum(-1, keepdim=True) * b1
+    b2 = u * torch.rsqrt((u * u).sum(-1, keepdim=True).clamp_min(tiny))
+    return torch.stack([b1, b2, torch.linalg.cross(b1, b2, dim=-1)], -1)
 
 
 def matrix_to_rotation_6d(R: Tensor) -> Tensor:

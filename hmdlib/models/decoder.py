@@ -23,7 +23,8 @@ from torch import nn
 
 from hmdlib.geometry import so3
 from hmdlib.models.blocks import ResidualBlock, activation_module
-from hmdlib.skeleton import NUM_JOINTS, Skeleton, forward_kinematics
+from hmdlib.models.kinematics import LevelKinematics
+from hmdlib.skeleton import NUM_JOINTS, Skeleton
 
 Tensor = torch.Tensor
 
@@ -69,9 +70,14 @@ class PoseDecoder(nn.Module):
         self.register_buffer("identity_6d", identity_6d, persistent=False)
         rest_root = self.skeleton.offsets[0].to(torch.float32)
         self.register_buffer("rest_root", rest_root, persistent=False)
+        self.kinematics = LevelKinematics(self.skeleton)  # non-persistent buffers only: same state_dict
 
-    def forward(self, z: Tensor) -> DecodedPose:
-        """z: [..., d] -> :class:`DecodedPose` with global poses [..., 22, 4, 4]."""
+    def rigid_transforms(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The decoder without the homogeneous row: what the likelihood needs, with less memory traffic.
+
+        z: [..., d] -> (global ``[R | t]`` blocks [..., 22, 3, 4], local rotations [..., 22, 3, 3],
+        root position [..., 3]).
+        """
         if z.shape[-1] != self.latent_dim:
             raise ValueError(f"decoder expects z of shape [..., {self.latent_dim}], got {tuple(z.shape)}")
         out = self.output(self.act(self.blocks(self.input(z))))
@@ -81,4 +87,10 @@ class PoseDecoder(nn.Module):
             root = out[..., 6 * NUM_JOINTS :]
         else:
             root = self.rest_root.expand(*z.shape[:-1], 3)
-        return DecodedPose(forward_kinematics(local, root, self.skeleton), local, root)
+        return self.kinematics(local, root), local, root
+
+    def forward(self, z: Tensor) -> DecodedPose:
+        """z: [..., d] -> :class:`DecodedPose` with global poses [..., 22, 4, 4]."""
+        blocks, local, root = self.rigid_transforms(z)
+        bottom = self.kinematics.bottom.expand(*blocks.shape[:-2], 1, 4)
+        return DecodedPose(torch.cat([blocks, bottom], -2), local, root)

@@ -31,6 +31,7 @@ from hmdlib.geometry import (
     SIGMA_ROTATION,
     SIGMA_TRANSLATION,
     se3_distance_terms,
+    so3,
     so3_concentrated_log_normalizer,
 )
 
@@ -85,6 +86,17 @@ def log_likelihood(
     return joint_log_likelihood(predicted, target, sigma_translation, sigma_rotation).sum(-1)
 
 
+def _decoded_distance_terms(model, z: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
+    """``se3_distance_terms(model.decode(z), target)``, without the decoder's 4x4 assembly when it has
+    :meth:`~hmdlib.models.PoseDecoder.rigid_transforms` (the gradient then skips the homogeneous row)."""
+    rigid = getattr(getattr(model, "decoder", None), "rigid_transforms", None)
+    if rigid is None:
+        return se3_distance_terms(model.decode(z), target)
+    blocks = rigid(z)[0]  # [..., 22, 3, 4]
+    dt = blocks[..., 3] - target[..., :3, 3]
+    return (dt * dt).sum(-1), so3.squared_geodesic_angle(blocks[..., :3], target[..., :3, :3])
+
+
 def kl_to_standard_normal(q: Normal) -> Tensor:
     """Analytic ``KL(q || N(0, I))`` of a diagonal Normal with batch shape [..., d] -> [...]"""
     var = q.scale**2
@@ -125,8 +137,7 @@ def elbo_terms(
     q = model.encode(batch)
     target = model.targets(batch)
     z = sample_latents(q, num_samples, generator)  # [S, ..., d]
-    predicted = model.decode(z)  # [S, ..., 22, 4, 4]
-    t2, theta2 = se3_distance_terms(predicted, target)  # [S, ..., 22]
+    t2, theta2 = _decoded_distance_terms(model, z, target)  # [S, ..., 22]
     log_lik = _log_likelihood_from_terms(t2, theta2, sigma_translation, sigma_rotation).sum(-1)
     reconstruction = log_lik.mean(0).mean()
     kl = kl_to_standard_normal(q).mean()
@@ -167,8 +178,9 @@ def iwae_bound(
     chunks = []
     for start in range(0, num_samples, chunk_size):
         z = sample_latents(q, min(chunk_size, num_samples - start), generator)
+        t2, theta2 = _decoded_distance_terms(model, z, target)
         log_w = (
-            log_likelihood(model.decode(z), target, sigma_translation, sigma_rotation)
+            _log_likelihood_from_terms(t2, theta2, sigma_translation, sigma_rotation).sum(-1)
             + prior.log_prob(z).sum(-1)
             - q.log_prob(z).sum(-1)
         )

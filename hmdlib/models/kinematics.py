@@ -1,0 +1,89 @@
+"""Forward kinematics for the decoder, batched by tree depth on 3x4 affine blocks.
+
+The same map as :func:`hmdlib.skeleton.forward_kinematics` (its test oracle),
+``T_j = T_parent(j) [[Omega_j, o_j], [0, 1]]``, organised for the decoder's two regimes:
+
+* training (thousands of frames): one product per depth level instead of one per joint, and the joints
+  of a level are cut from one tensor with ``split`` (whose backward is one ``cat``) rather than indexed
+  one by one (each index's backward writes a full-size zero gradient);
+* streaming (batch 1): the cost is per operator, and the whole tree is about 15 operators (7 levels for
+  SMPL-22) instead of about 65.
+
+Each level multiplies the parents' ``[R | t]`` (3x4) by the children's local 4x4 blocks, which gives the
+rotations ``R_p Omega_j`` and the translations ``t_p + R_p o_j`` in one ``matmul``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from hmdlib.skeleton import Skeleton
+
+Tensor = torch.Tensor
+
+__all__ = ["LevelKinematics"]
+
+
+class LevelKinematics(nn.Module):
+    """Local rotations and root position -> global ``[R | t]`` blocks of every joint.
+
+    skeleton: the kinematic tree (parents listed before children). Holds only non-persistent buffers, so
+    a module owning it keeps its ``state_dict``.
+    """
+
+    def __init__(self, skeleton: Skeleton):
+        super().__init__()
+        self.num_joints = len(skeleton.parents)
+        levels = skeleton.levels
+        order = [j for level in levels for j in level]
+        self._order = None if order == list(range(self.num_joints)) else order
+        self._inverse = None if self._order is None else [order.index(j) for j in range(self.num_joints)]
+        self._sizes = [len(level) for level in levels]
+        # how each level reads its parents from the previous level's [..., k, 3, 4] tensor
+        self._parents: list[tuple[str, object]] = []
+        for previous, level in zip(levels[:-1], levels[1:], strict=True):
+            pos = [previous.index(skeleton.parents[j]) for j in level]
+            if len(set(pos)) == 1 and len(previous) == 1:
+                self._parents.append(("all", None))  # broadcast in the matmul
+            elif pos == list(range(pos[0], pos[0] + len(pos))):
+                self._parents.append(("slice", (pos[0], len(pos))))
+            else:
+                self._parents.append(("index", pos))
+        offsets = skeleton.offsets  # float64, cast to the input's dtype per call (as the skeleton's FK)
+        if self._order is not None:
+            offsets = offsets[order]
+        self.register_buffer("offsets", offsets[1:].clone(), persistent=False)  # [J - 1, 3] non-root bones
+        self.register_buffer("bottom", torch.tensor([[0.0, 0.0, 0.0, 1.0]]), persistent=False)
+
+    def local_blocks(self, local_rotations: Tensor, root_position: Tensor) -> Tensor:
+        """The local 3x4 blocks ``[Omega_j | o_j]`` (``o_0`` = root position), in level order.
+
+        local_rotations: [..., J, 3, 3]; root_position: [..., 3] -> [..., J, 3, 4]
+        """
+        if self._order is not None:
+            local_rotations = local_rotations[..., self._order, :, :]
+        batch = local_rotations.shape[:-3]
+        offsets = self.offsets.to(local_rotations.dtype)
+        trans = torch.cat([root_position[..., None, :], offsets.expand(*batch, -1, 3)], -2)
+        return torch.cat([local_rotations, trans[..., None]], -1)
+
+    def forward_blocks(self, blocks: Tensor) -> Tensor:
+        """Local 3x4 blocks in level order [..., J, 3, 4] -> global ``[R | t]`` in joint order [..., J, 3, 4]."""
+        batch = blocks.shape[:-3]
+        full = torch.cat([blocks, self.bottom.expand(*batch, self.num_joints, 1, 4)], -2)
+        pieces = torch.split(full, self._sizes, dim=-3)
+        out = [pieces[0][..., :3, :]]
+        for (kind, arg), local in zip(self._parents, pieces[1:], strict=True):
+            prev = out[-1]
+            if kind == "slice":
+                prev = prev.narrow(-3, arg[0], arg[1])
+            elif kind == "index":
+                prev = prev[..., arg, :, :]
+            out.append(prev @ local)
+        g = torch.cat(out, -3)
+        return g if self._inverse is None else g[..., self._inverse, :, :]
+
+    def forward(self, local_rotations: Tensor, root_position: Tensor) -> Tensor:
+        """local_rotations: [..., J, 3, 3]; root_position: [..., 3] (same batch) -> global [R | t] [..., J, 3, 4]"""
+        return self.forward_blocks(self.local_blocks(local_rotations, root_position))
