@@ -63,6 +63,7 @@ __all__ = [
     "heading_angle",
     "yaw_rotation",
     "canonical_transforms",
+    "canonical_transform_from_reference",
 ]
 
 TARGET_FPS = 30.0
@@ -216,12 +217,19 @@ def canonical_transforms(final_poses: Tensor, frame: str = "pelvis", keep_height
     final_poses: shape=[..., 22, 4, 4] -> shape=[..., 4, 4]
     """
     joint = _REFERENCE_JOINT[check_frame(frame)]
-    reference = final_poses[..., joint, :, :]
+    return canonical_transform_from_reference(final_poses[..., joint, :, :], keep_height)
+
+
+def canonical_transform_from_reference(reference: Tensor, keep_height: bool = True) -> Tensor:
+    """The ``C`` of :func:`canonical_transforms` from the reference joint's pose alone (e.g. a live head pose).
+
+    reference: shape=[..., 4, 4] -> shape=[..., 4, 4]
+    """
     R = yaw_rotation(-heading_angle(reference[..., :3, :3]))
     origin = reference[..., :3, 3].clone()
     if keep_height:
         origin[..., 1] = 0.0
-    C = torch.zeros(*R.shape[:-2], 4, 4, dtype=final_poses.dtype, device=final_poses.device)
+    C = torch.zeros(*R.shape[:-2], 4, 4, dtype=reference.dtype, device=reference.device)
     C[..., :3, :3] = R
     C[..., :3, 3] = -(R @ origin[..., None])[..., 0]
     C[..., 3, 3] = 1.0

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch.distributions import Normal
 
-from hmdlib.data.preprocess import canonical_transforms
+from hmdlib.data.preprocess import canonical_transform_from_reference, canonical_transforms
 from hmdlib.geometry import se3
 from hmdlib.models.encoders import gaussian_from_output
 from hmdlib.models.vae import HmdVAE
@@ -154,11 +154,27 @@ class StreamingPredictor:
     of the about 100 small operators, about 1.5x faster at batch 1 on a CPU (benchmarks/bench_models.py,
     docs/models.md). The traced function is specialised to batch 1 and **snapshots the weights**: build a
     new predictor after further training.
+    canonicalize: ``None`` (default) feeds the poses as given: they must already be in the model's frame,
+    as in a window of :mod:`hmdlib.data.windows` (then steps match :func:`predict` with
+    ``canonicalize="window"``). ``"headset"``, for a live stream in world coordinates with a model trained
+    in the headset frame: each step expresses the last T frames in the canonical frame of the newest head
+    pose (:func:`hmdlib.data.preprocess.canonical_transform_from_reference`), as in training, and returns the
+    body in world coordinates; the T per-frame embeddings are recomputed each step (one [T, 36] x [36, E]
+    product). Models trained in the paper's pelvis frame need the true pelvis, which a headset does not
+    have, so they cannot be streamed from world coordinates.
     """
 
-    def __init__(self, model: HmdVAE, jit: bool = False):
+    def __init__(self, model: HmdVAE, jit: bool = False, canonicalize: str | None = None):
         if model.setting == 0:
             raise ValueError("StreamingPredictor needs a head-and-hands model (settings 1-4), got setting 0")
+        if canonicalize not in (None, "headset"):
+            raise ValueError(
+                f"StreamingPredictor: canonicalize must be None or 'headset', got {canonicalize!r}"
+            )
+        self.canonicalize = canonicalize
+        self._poses: Tensor | None = (
+            None  # [2T, 3, 4, 4] raw poses, same ring layout (canonicalize="headset")
+        )
         self.model = model.eval()
         self._core = _StreamingCore(model)
         if jit:
@@ -170,11 +186,14 @@ class StreamingPredictor:
     def reset(self) -> None:
         """Forget the history (a new stream)."""
         self._ring = None
+        self._poses = None
         self._count = 0
 
     @torch.inference_mode()
     def step(self, head_and_hands: Tensor) -> Tensor:
         """head_and_hands: [3, 4, 4] poses (head, left wrist, right wrist) or [36] features -> [22, 4, 4]"""
+        if self.canonicalize is not None:
+            return self._step_headset(head_and_hands)
         x = head_and_hands
         if x.shape[-2:] == (4, 4):
             x = torch.cat([x[..., :3, 3], x[..., :3, :3].flatten(-2)], -1)
@@ -195,6 +214,28 @@ class StreamingPredictor:
         self._ring[:, p] = e
         self._ring[:, p + T] = e
         return self._core(self._ring[:, p + 1 : p + 1 + T])
+
+    def _step_headset(self, poses: Tensor) -> Tensor:
+        if poses.shape != (3, 4, 4):
+            raise ValueError(
+                f"StreamingPredictor(canonicalize='headset'): step takes [3, 4, 4] poses, got {tuple(poses.shape)}"
+            )
+        C = canonical_transform_from_reference(poses[0])
+        model = self.model
+        if not model.is_sequence_model:
+            return se3.inverse(C) @ self._core(se3.to_features(C @ poses).reshape(1, 36))
+        T = model.encoder.history
+        if self._poses is None:
+            self._poses = poses[None].expand(2 * T, 3, 4, 4).clone()
+            self._count = 0
+        else:
+            self._count += 1
+        p = self._count % T
+        self._poses[p] = poses
+        self._poses[p + T] = poses
+        history = C @ self._poses[p + 1 : p + 1 + T]  # [T, 3, 4, 4], oldest first, in the frame of the newest
+        e = model.encoder.embed_frames(se3.to_features(history).reshape(T, 36))  # [T, E]
+        return se3.inverse(C) @ self._core(e[None])
 
 
 class _StreamingCore(torch.nn.Module):

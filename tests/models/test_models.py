@@ -208,3 +208,25 @@ def test_hmdvae_rejects_bad_setting():
         HmdVAE(7, model.encoder, model.decoder)
     with pytest.raises(ValueError, match="setting 0"):
         StreamingPredictor(build_model(tiny_config(0)))
+
+
+@pytest.mark.parametrize(("setting", "jit"), [(1, False), (2, False), (2, True)])
+def test_headset_streaming_matches_predict_and_is_equivariant_to_the_world_frame(setting, jit):
+    """A live stream in world coordinates: each step canonicalises by the newest head pose, as in training."""
+    data = tiny_data(frame="headset")
+    model = build_model(tiny_config(setting).replace(frame="headset"))
+    test = data.test.subset(torch.arange(1))
+    expected = predict(model, test)[0]  # canonicalize="frame": each t in the headset frame of t
+    poses = test.batch(torch.arange(1)).global_poses[0][:, list(HEAD_AND_HANDS)]  # [64, 3, 4, 4]
+    stream = StreamingPredictor(model, jit=jit, canonicalize="headset")
+    got = torch.stack([stream.step(poses[t]) for t in range(24)])
+    torch.testing.assert_close(got, expected[:24], atol=1e-4, rtol=1e-4)
+    # the same stream in another world frame (a yaw and a shift) gives the same body in that frame
+    G = se3.from_rotation_translation(
+        torch.tensor([[0.6, 0.0, 0.8], [0.0, 1.0, 0.0], [-0.8, 0.0, 0.6]]), torch.tensor([3.0, 0.0, -2.0])
+    )
+    stream.reset()
+    moved = torch.stack([stream.step(G @ poses[t]) for t in range(24)])
+    torch.testing.assert_close(moved, G @ got, atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="canonicalize"):
+        StreamingPredictor(model, canonicalize="pelvis")
