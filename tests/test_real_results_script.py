@@ -89,6 +89,14 @@ def test_tiny_synthetic_run_and_report(rr, tmp_path):
     assert figure.stat().st_size > 1000
     doc.write_text("no markers")
     assert rr.main(["report", "--out", str(out), "--update-docs", str(doc)]) == 2
+    # a named block is written between its own markers; the main block is left as it is
+    begin, end = rr.block_markers("long")
+    doc.write_text(f"{rr.BEGIN}\nmain\n{rr.END}\n{begin}\nold\n{end}\n")
+    assert rr.main(["report", "--out", str(out), "--update-docs", str(doc), "--block", "long"]) == 0
+    text = doc.read_text()
+    assert text.startswith(f"{rr.BEGIN}\nmain\n{rr.END}\n{begin}\n") and "old" not in text
+    assert "model 2 (head+hands, 16 frames)" in text.split(begin)[1]
+    assert rr.main(["report", "--out", str(out), "--update-docs", str(doc), "--block", "a b"]) == 2
 
 
 def test_per_frame_prediction(rr):

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import torch
 
+from hmdlib.errors import GeometryError
 from hmdlib.geometry import so3
 
 Tensor = torch.Tensor
@@ -170,5 +171,5 @@ def to_features(T: Tensor) -> Tensor:
 def from_features(f: Tensor) -> Tensor:
     """Inverse of :func:`to_features` (no re-orthonormalisation). [..., 12] -> [..., 4, 4]"""
     if f.shape[-1] != 12:
-        raise ValueError(f"from_features: last dimension must be 12, got shape {tuple(f.shape)}")
+        raise GeometryError(f"from_features: last dimension must be 12, got shape {tuple(f.shape)}")
     return from_rotation_translation(f[..., 3:].unflatten(-1, (3, 3)), f[..., :3])

@@ -33,6 +33,7 @@ import math
 import numpy as np
 import torch
 
+from hmdlib.errors import GeometryError
 from hmdlib.geometry import se3, so3
 from hmdlib.geometry.se3_distance import SIGMA_ROTATION, SIGMA_TRANSLATION
 
@@ -61,7 +62,7 @@ def so3_concentrated_log_normalizer(sigma_rotation: float | Tensor) -> Tensor:
     """
     s = torch.as_tensor(sigma_rotation, dtype=torch.float64)
     if not bool(torch.all(s > 0)):
-        raise ValueError(f"sigma_rotation must be positive, got {sigma_rotation}")
+        raise GeometryError(f"sigma_rotation must be positive, got {sigma_rotation}")
     s = s[..., None]
     upper = torch.clamp(20.0 * s, max=math.pi)
     nodes = torch.as_tensor(_GL_NODES, dtype=torch.float64)
@@ -143,9 +144,9 @@ class SO3ConcentratedGaussian:
 
     def __init__(self, mean: Tensor, sigma_rotation: float = SIGMA_ROTATION):
         if sigma_rotation <= 0:
-            raise ValueError(f"sigma_rotation must be positive, got {sigma_rotation}")
+            raise GeometryError(f"sigma_rotation must be positive, got {sigma_rotation}")
         if mean.shape[-2:] != (3, 3):
-            raise ValueError(f"mean must have shape [..., 3, 3], got {tuple(mean.shape)}")
+            raise GeometryError(f"mean must have shape [..., 3, 3], got {tuple(mean.shape)}")
         self.mean = mean
         self.sigma_rotation = float(sigma_rotation)
         self.log_normalizer = float(so3_concentrated_log_normalizer(self.sigma_rotation))
@@ -192,9 +193,9 @@ class SE3ConcentratedGaussian:
         sigma_rotation: float = SIGMA_ROTATION,
     ):
         if sigma_translation <= 0:
-            raise ValueError(f"sigma_translation must be positive, got {sigma_translation}")
+            raise GeometryError(f"sigma_translation must be positive, got {sigma_translation}")
         if mean.shape[-2:] != (4, 4):
-            raise ValueError(f"mean must have shape [..., 4, 4], got {tuple(mean.shape)}")
+            raise GeometryError(f"mean must have shape [..., 4, 4], got {tuple(mean.shape)}")
         self.mean = mean
         self.sigma_translation = float(sigma_translation)
         self.rotation = SO3ConcentratedGaussian(se3.rotation(mean), sigma_rotation)

@@ -20,6 +20,8 @@ from __future__ import annotations
 import roma
 import torch
 
+from hmdlib.errors import GeometryError
+
 Tensor = torch.Tensor
 
 __all__ = [
@@ -247,7 +249,7 @@ def rotation_6d_to_matrix(x: Tensor) -> Tensor:
     x: shape=[..., 6] -> shape=[..., 3, 3]
     """
     if x.shape[-1] != 6:
-        raise ValueError(f"rotation_6d_to_matrix: last dimension must be 6, got shape {tuple(x.shape)}")
+        raise GeometryError(f"rotation_6d_to_matrix: last dimension must be 6, got shape {tuple(x.shape)}")
     tiny = torch.finfo(x.dtype).tiny
     a1, a2 = x[..., :3], x[..., 3:]
     b1 = a1 * torch.rsqrt((a1 * a1).sum(-1, keepdim=True).clamp_min(tiny))
