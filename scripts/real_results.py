@@ -66,6 +66,8 @@ BASELINE_LABELS = {
     "knn16": "8-NN, 16-frame history",
     "mlp1": "MLP, no history",
     "mlp16": "MLP, 16-frame history",
+    # the same MLP with a longer budget, copied in from another --out (docs/results_real.md, longer training)
+    "mlp16_long": "MLP, 16-frame history, <= 60 epochs",
 }
 DIVERSITY_FRAMES = (15, 31, 47, 63)  # frames of each 64-frame test window whose 10 samples are compared
 BEGIN, END = (
