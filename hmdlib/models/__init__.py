@@ -3,7 +3,8 @@
 from hmdlib.models.blocks import ConvResidualBlock, ResidualBlock, init_parameters
 from hmdlib.models.decoder import DecodedPose, PoseDecoder
 from hmdlib.models.encoders import PoseEncoder, SequenceEncoder
-from hmdlib.models.predict import StreamingPredictor, encode_every_frame, frame_features, predict
+from hmdlib.models.predict import encode_every_frame, frame_features, predict
+from hmdlib.models.streaming import StreamingPredictor
 from hmdlib.models.vae import BODY_DIM, HEAD_AND_HANDS_DIM, HmdVAE, build_model
 
 __all__ = [

@@ -68,12 +68,27 @@ class LevelKinematics(nn.Module):
         trans = torch.cat([root_position[..., None, :], offsets.expand(*batch, -1, 3)], -2)
         return torch.cat([local_rotations, trans[..., None]], -1)
 
+    def local_homogeneous(self, local_rotations: Tensor, root_position: Tensor) -> Tensor:
+        """:meth:`local_blocks` with the bottom row ``[0, 0, 0, 1]``: [..., J, 3, 3], [..., 3] -> [..., J, 4, 4]"""
+        blocks = self.local_blocks(local_rotations, root_position)
+        return torch.cat([blocks, self.bottom.expand(*blocks.shape[:-3], self.num_joints, 1, 4)], -2)
+
     def forward_blocks(self, blocks: Tensor) -> Tensor:
         """Local 3x4 blocks in level order [..., J, 3, 4] -> global ``[R | t]`` in joint order [..., J, 3, 4]."""
         batch = blocks.shape[:-3]
         full = torch.cat([blocks, self.bottom.expand(*batch, self.num_joints, 1, 4)], -2)
+        return self._compose(full, rows=3)
+
+    def forward_homogeneous(self, local: Tensor) -> Tensor:
+        """Local 4x4 transforms in level order [..., J, 4, 4] -> global 4x4 poses in joint order [..., J, 4, 4].
+
+        The streaming form: no 3x4 block to assemble and no bottom row to append afterwards.
+        """
+        return self._compose(local, rows=4)
+
+    def _compose(self, full: Tensor, rows: int) -> Tensor:
         pieces = torch.split(full, self._sizes, dim=-3)
-        out = [pieces[0][..., :3, :]]
+        out = [pieces[0][..., :rows, :]]
         for (kind, arg), local in zip(self._parents, pieces[1:], strict=True):
             prev = out[-1]
             if kind == "slice":

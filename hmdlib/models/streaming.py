@@ -1,0 +1,334 @@
+"""Frame-by-frame inference for a live headset stream: :class:`StreamingPredictor`.
+
+At batch 1 on a CPU the cost of one step is not arithmetic (about 10 MFLOP for model 4) but the number of
+operators and the weights that every step reads: the paper-sized model 4 holds 3.2 MB of float32 weights,
+more than a core's L2 cache on most CPUs, so each step streams them from L3 or memory. The ``jit=True``
+path therefore packs the whole map history -> pose into few, large operators on pre-transposed weights
+(:class:`_PackedCore`) and compiles it with ``torch.jit.trace`` + ``freeze``. docs/models.md has the
+measured latencies and the model sizes that fit a 200 us budget.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+import torch.nn.functional as F
+
+from hmdlib.data.preprocess import canonical_transform_from_reference
+from hmdlib.geometry import se3
+from hmdlib.models.vae import HmdVAE
+from hmdlib.skeleton import NUM_JOINTS
+
+Tensor = torch.Tensor
+
+__all__ = ["StreamingPredictor"]
+
+
+class StreamingPredictor:
+    """Frame-by-frame inference for a live headset stream (batch 1), with a cached history.
+
+    Each :meth:`step` takes the newest head and hands poses and returns the body for that frame from the
+    posterior mean. Sequence models keep the per-frame embeddings (the encoder's shared per-frame linear
+    layer, 128 numbers) of the last T frames in a ring buffer, so a step costs one per-frame linear, the
+    convolution stack and the decoder; the first frame fills the whole buffer (the padding of
+    :func:`hmdlib.models.predict`). Steps run under ``torch.inference_mode``. Latency is per-operator bound
+    at batch 1: use one thread (``torch.set_num_threads(1)``; the caller's choice, never set here).
+
+    model: an :class:`HmdVAE` of setting 1..4 (head and hands input), on the CPU or a GPU. The eager path
+    (``jit=False``) reads the model's live weights at every step.
+    jit: pack the history -> pose function (encoder mean, decoder, forward kinematics) into about 80
+    operators on pre-transposed weights and compile it with ``torch.jit.trace`` + ``torch.jit.freeze`` at
+    construction (a second or two, never at import): about 2x faster than eager at batch 1 on a CPU
+    (benchmarks/bench_models.py, docs/models.md). The compiled function is specialised to batch 1 and
+    **snapshots the weights**: build a new predictor after further training.
+    canonicalize: ``None`` (default) feeds the poses as given: they must already be in the model's frame,
+    as in a window of :mod:`hmdlib.data.windows` (then steps match :func:`hmdlib.models.predict` with
+    ``canonicalize="window"``). ``"headset"``, for a live stream in world coordinates with a model trained
+    in the headset frame: each step expresses the last T frames in the canonical frame of the newest head
+    pose (:func:`hmdlib.data.preprocess.canonical_transform_from_reference`), as in training, and returns the
+    body in world coordinates; the T per-frame embeddings are recomputed each step (one [T, 36] x [36, E]
+    product). Models trained in the paper's pelvis frame need the true pelvis, which a headset does not
+    have, so they cannot be streamed from world coordinates.
+    """
+
+    def __init__(self, model: HmdVAE, jit: bool = False, canonicalize: str | None = None):
+        if model.setting == 0:
+            raise ValueError("StreamingPredictor needs a head-and-hands model (settings 1-4), got setting 0")
+        if canonicalize not in (None, "headset"):
+            raise ValueError(
+                f"StreamingPredictor: canonicalize must be None or 'headset', got {canonicalize!r}"
+            )
+        self.canonicalize = canonicalize
+        self._poses: Tensor | None = (
+            None  # [2T, 3, 4, 4] raw poses, same ring layout (canonicalize="headset")
+        )
+        self.model = model.eval()
+        self._core = _trace(_PackedCore(model), model) if jit else _StreamingCore(model)
+        self._ring: Tensor | None = None  # [1, 2T, E]: frame c at c % T and c % T + T
+        self._count = 0
+
+    def reset(self) -> None:
+        """Forget the history (a new stream)."""
+        self._ring = None
+        self._poses = None
+        self._count = 0
+
+    @torch.inference_mode()
+    def step(self, head_and_hands: Tensor) -> Tensor:
+        """head_and_hands: [3, 4, 4] poses (head, left wrist, right wrist) or [36] features -> [22, 4, 4]"""
+        if self.canonicalize is not None:
+            return self._step_headset(head_and_hands)
+        x = head_and_hands
+        if x.shape[-2:] == (4, 4):
+            x = torch.cat([x[..., :3, 3], x[..., :3, :3].flatten(-2)], -1)
+        x = x.reshape(1, 36)
+        model = self.model
+        if not model.is_sequence_model:
+            return self._core(x)
+        enc = model.encoder
+        T = enc.history
+        e = enc.embed_frames(x)  # [1, E]
+        if self._ring is None:
+            self._ring = e[:, None].expand(1, 2 * T, e.shape[-1]).clone()
+            self._count = 0
+        else:
+            self._count += 1
+        p = self._count % T
+        # written twice, so that the last T frames are always one contiguous slice, oldest first
+        self._ring[:, p] = e
+        self._ring[:, p + T] = e
+        return self._core(self._ring[:, p + 1 : p + 1 + T])
+
+    def _step_headset(self, poses: Tensor) -> Tensor:
+        if poses.shape != (3, 4, 4):
+            raise ValueError(
+                f"StreamingPredictor(canonicalize='headset'): step takes [3, 4, 4] poses, got {tuple(poses.shape)}"
+            )
+        C = canonical_transform_from_reference(poses[0])
+        model = self.model
+        if not model.is_sequence_model:
+            return se3.inverse(C) @ self._core(se3.to_features(C @ poses).reshape(1, 36))
+        T = model.encoder.history
+        if self._poses is None:
+            self._poses = poses[None].expand(2 * T, 3, 4, 4).clone()
+            self._count = 0
+        else:
+            self._count += 1
+        p = self._count % T
+        self._poses[p] = poses
+        self._poses[p + T] = poses
+        history = C @ self._poses[p + 1 : p + 1 + T]  # [T, 3, 4, 4], oldest first, in the frame of the newest
+        e = model.encoder.embed_frames(se3.to_features(history).reshape(T, 36))  # [T, E]
+        return se3.inverse(C) @ self._core(e[None])
+
+
+class _StreamingCore(torch.nn.Module):
+    """Encoder input (features [1, 36], or the embedding window [1, T, E]) -> pose of the posterior mean."""
+
+    def __init__(self, model: HmdVAE):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: Tensor) -> Tensor:
+        m = self.model
+        raw = m.encoder.forward_embeddings(x) if m.is_sequence_model else m.encoder.forward_raw(x)
+        return m.decode(raw[..., : m.latent_dim])[0]
+
+
+def _buffers(module: torch.nn.Module, items) -> None:
+    """Register (name, tensor) pairs as non-persistent buffers (they follow ``.to(device)``)."""
+    for name, tensor in items:
+        module.register_buffer(name, tensor, persistent=False)
+
+
+def _affine(linear: torch.nn.Linear, rows: int | None = None) -> tuple[Tensor, Tensor]:
+    """nn.Linear -> (weight [in, out] contiguous, bias [out]) for ``addmm``; ``rows``: keep the first outputs."""
+    w, b = linear.weight, linear.bias
+    if rows is not None:
+        w, b = w[:rows], b[:rows]
+    return w.t().contiguous(), b.clone()
+
+
+def _pack_conv(weight: Tensor) -> Tensor:
+    """Conv1d weight [C_out, C_in, 3] -> [3 C_in, C_out], rows tap-major (k * C_in + c)."""
+    c_out, c_in, k = weight.shape
+    return weight.permute(2, 1, 0).reshape(k * c_in, c_out).contiguous()
+
+
+def _norm_params(norm: torch.nn.Module, shape: tuple[int, ...]) -> tuple[Tensor, Tensor, float] | None:
+    """LayerNorm / GroupNorm(1) over ``shape`` -> (weight, bias, eps) broadcast to ``shape``; Identity -> None."""
+    if isinstance(norm, torch.nn.Identity):
+        return None
+    return norm.weight.expand(shape).contiguous(), norm.bias.expand(shape).contiguous(), norm.eps
+
+
+class _PackedMLP(torch.nn.Module):
+    """Linear -> n pre-activation residual blocks -> act -> Linear, at batch 1 on [1, width] rows.
+
+    Weights pre-transposed for ``addmm`` (``F.linear`` transposes them per call), the bias of the second
+    layer of each block added after the skip. ``out_rows`` keeps the first outputs only (the mean half of
+    an encoder); ``out_offset`` is added to the output bias (the decoder's identity 6D code).
+    """
+
+    def __init__(self, first, blocks, act, last, out_rows: int | None = None, out_offset=None):
+        super().__init__()
+        self.act = act
+        _buffers(self, zip(("w_in", "b_in"), _affine(first), strict=True))
+        self.blocks = []
+        for i, block in enumerate(blocks):
+            width = block.fc1.in_features
+            norm = _norm_params(block.norm, (width,))
+            packed = dict(zip(("w1", "b1"), _affine(block.fc1), strict=True))
+            packed.update(zip(("w2", "b2"), _affine(block.fc2), strict=True))
+            if norm is not None:
+                packed["gw"], packed["gb"] = norm[0], norm[1]
+            for k, v in packed.items():
+                self.register_buffer(f"block{i}_{k}", v, persistent=False)
+            self.blocks.append((i, norm is not None, norm[2] if norm else 0.0, block.act, width))
+        w_out, b_out = _affine(last, out_rows)
+        _buffers(self, {"w_out": w_out, "b_out": b_out if out_offset is None else b_out + out_offset}.items())
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = torch.addmm(self.b_in, x, self.w_in)
+        for i, layer, eps, act, width in self.blocks:
+            y = h
+            if layer:
+                y = F.layer_norm(
+                    y, (width,), getattr(self, f"block{i}_gw"), getattr(self, f"block{i}_gb"), eps
+                )
+            y = act(torch.addmm(getattr(self, f"block{i}_b1"), act(y), getattr(self, f"block{i}_w1")))
+            h = torch.addmm(h, y, getattr(self, f"block{i}_w2")) + getattr(self, f"block{i}_b2")
+        return torch.addmm(self.b_out, self.act(h), self.w_out)
+
+
+class _PackedSequenceEncoder(torch.nn.Module):
+    """The sequence encoder's conv stack in time-major layout: embedding window [1, T, E] -> mean [1, d].
+
+    Each kernel-3 convolution is one ``addmm`` on a [T, 3C] im2col matrix, which is a strided view of the
+    zero-padded [T + 2, C] map (rows t..t+2 are contiguous); the GroupNorm(1) is one ``layer_norm`` over
+    [T, C] with the per-channel affine weights broadcast to [T, C]; the 1x1 input convolution of
+    [embedding, position] is one product whose bias carries the positional term; only the mean half of the
+    output layer is computed.
+    """
+
+    def __init__(self, enc, latent_dim: int):
+        super().__init__()
+        T, E, C, d = enc.history, enc.embed_dim, enc.input.out_channels, latent_dim
+        self.T, self.C = T, C
+        self.act = enc.act
+        w_in = enc.input.weight[:, :, 0]  # [C, E + 1]: embedding channels, then position
+        _buffers(
+            self,
+            {
+                "w_in": w_in[:, :E].t().contiguous(),
+                "b_in": (enc.position.reshape(T, 1) * w_in[:, E] + enc.input.bias).contiguous(),  # [T, C]
+                "zero_row": w_in.new_zeros(1, C),
+            }.items(),
+        )
+        self.blocks = []
+        for i, block in enumerate(enc.blocks):
+            norm = _norm_params(block.norm, (T, C))
+            packed = {
+                "w1": _pack_conv(block.conv1.weight),
+                "b1": block.conv1.bias.clone(),
+                "w2": _pack_conv(block.conv2.weight),
+                "b2": block.conv2.bias.clone(),
+            }
+            if norm is not None:
+                packed["gw"], packed["gb"] = norm[0], norm[1]
+            for k, v in packed.items():
+                self.register_buffer(f"block{i}_{k}", v, persistent=False)
+            self.blocks.append((i, norm is not None, norm[2] if norm else 0.0, block.act))
+        # flatten order of [C, T] (channel-major) -> rows t * C + c of the time-major map
+        w_out = enc.output.weight[:d].reshape(d, C, T).permute(2, 1, 0).reshape(T * C, d)
+        _buffers(self, {"w_out": w_out.contiguous(), "b_out": enc.output.bias[:d].clone()}.items())
+
+    def _conv(self, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
+        padded = torch.cat([self.zero_row, h, self.zero_row])  # zero padding as Conv1d(padding=1)
+        cols = padded.as_strided((self.T, 3 * self.C), (self.C, 1))  # row t = padded rows t, t+1, t+2
+        return torch.addmm(b, cols, w)
+
+    def forward(self, e: Tensor) -> Tensor:
+        h = e[0] @ self.w_in + self.b_in  # [T, C] (addmm with a 2-D bias trips the JIT shape pass)
+        for i, layer, eps, act in self.blocks:
+            y = h
+            if layer:
+                gw, gb = getattr(self, f"block{i}_gw"), getattr(self, f"block{i}_gb")
+                y = F.layer_norm(y, (self.T, self.C), gw, gb, eps)
+            y = act(self._conv(act(y), getattr(self, f"block{i}_w1"), getattr(self, f"block{i}_b1")))
+            h = h + self._conv(y, getattr(self, f"block{i}_w2"), getattr(self, f"block{i}_b2"))
+        return torch.addmm(self.b_out, self.act(h).reshape(1, -1), self.w_out)
+
+
+class _PackedDecoder(torch.nn.Module):
+    """The decoder at batch 1: z [1, d] -> global poses [22, 4, 4].
+
+    The identity 6D offset is folded into the output bias; Gram-Schmidt runs on [22, 3] rows; forward
+    kinematics multiplies 4x4 transforms level by level
+    (:meth:`hmdlib.models.kinematics.LevelKinematics.forward_homogeneous`), so no bottom row is appended.
+    """
+
+    def __init__(self, decoder):
+        super().__init__()
+        self.mlp = _PackedMLP(
+            decoder.input,
+            decoder.blocks,
+            decoder.act,
+            decoder.output,
+            out_offset=torch.cat(
+                [decoder.identity_6d, decoder.identity_6d.new_zeros(decoder.num_outputs - 6 * NUM_JOINTS)]
+            ),
+        )
+        self.kinematics = decoder.kinematics
+        self.fixed_root = not decoder.predict_root_translation
+        self.register_buffer("rest_root", decoder.rest_root.reshape(1, 3).clone(), persistent=False)
+        self.tiny = torch.finfo(decoder.identity_6d.dtype).tiny
+
+    def forward(self, z: Tensor) -> Tensor:
+        out = self.mlp(z)[0]
+        r = out[: 6 * NUM_JOINTS].view(NUM_JOINTS, 6)
+        a1, a2 = r[:, :3], r[:, 3:]
+        b1 = a1 * torch.rsqrt((a1 * a1).sum(-1, keepdim=True).clamp_min(self.tiny))
+        u = a2 - (b1 * a2).sum(-1, keepdim=True) * b1
+        b2 = u * torch.rsqrt((u * u).sum(-1, keepdim=True).clamp_min(self.tiny))
+        R = torch.stack(
+            [b1, b2, torch.linalg.cross(b1, b2, dim=-1)], -1
+        )  # columns, as so3.rotation_6d_to_matrix
+        root = self.rest_root if self.fixed_root else out[6 * NUM_JOINTS :].view(1, 3)
+        return self.kinematics.forward_homogeneous(self.kinematics.local_homogeneous(R, root[0]))
+
+
+class _PackedCore(torch.nn.Module):
+    """Same map as :class:`_StreamingCore` (tested to 1e-5), packed for batch 1; weights are copied (snapshot).
+
+    Input: the embedding window [1, T, E] (sequence models) or the features [1, 36]; output: [22, 4, 4].
+    """
+
+    def __init__(self, model: HmdVAE):
+        super().__init__()
+        enc, d = model.encoder, model.latent_dim
+        with torch.no_grad():
+            if model.is_sequence_model:
+                self.encoder = _PackedSequenceEncoder(enc, d)
+            else:
+                self.encoder = _PackedMLP(enc.input, enc.blocks, enc.act, enc.output, out_rows=d)
+            self.decoder = _PackedDecoder(model.decoder)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.decoder(self.encoder(x))
+
+
+def _trace(core: torch.nn.Module, model: HmdVAE):
+    device = next(model.parameters()).device
+    if model.is_sequence_model:
+        example = torch.zeros(1, model.encoder.history, model.encoder.embed_dim, device=device)
+    else:
+        example = torch.zeros(1, 36, device=device)
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks become constants: intended
+        # torch.jit is deprecated in favour of torch.compile, which measured slower here at batch 1
+        # (inductor, CPU: 490 us against 370 us for this trace; docs/models.md)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        traced = torch.jit.trace(core.eval(), example, check_trace=False)
+        return torch.jit.freeze(traced.eval())
