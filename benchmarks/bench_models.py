@@ -12,9 +12,14 @@
    quaternion) and ``naive`` (as previous, with 4x4 FK products joint by joint and a Python loop over the
    22 joints' likelihoods).
 2. Streaming latency of model 4 (batch 1, one thread), median and p99 in microseconds, target <= 200 us
-   median: (a) naive: re-encode the whole 16-frame history each frame under ``no_grad``;
+   median, for the paper-sized model 4 (hidden 256, convolutions of 128 channels: 3.5 MB of float32
+   weights) and the streaming-sized one of configs/streaming (hidden 128, 64 channels: 1.1 MB):
+   (a) naive: re-encode the whole 16-frame history each frame under ``no_grad``;
    (b) :class:`hmdlib.models.StreamingPredictor` (``inference_mode``, ring buffer of per-frame embeddings);
-   (c) ``StreamingPredictor(jit=True)`` (packed time-major conv stack, ``torch.jit.trace`` + ``freeze``).
+   (c) ``StreamingPredictor(jit=True)`` (encoder mean and decoder packed on pre-transposed weights,
+   ``torch.jit.trace`` + ``freeze``); (d) as (c) for a live stream in world coordinates
+   (``canonicalize="headset"``: each step expresses the 16 frames in the newest head pose's frame, inside
+   the trace). (a) and (b) on the paper-sized model only.
    Repeated in ``--rounds`` rounds (the candidates interleaved frame by frame); each round reports the
    wall-clock median and p99 and the median *thread CPU time* (``time.thread_time_ns``), which leaves out
    the time the thread waits for a core on a shared machine but not cache contention.
@@ -133,34 +138,52 @@ def summary(wall_us: list[float], cpu_us: list[float]) -> tuple[float, float, fl
     return statistics.median(wall), wall[min(len(wall) - 1, int(0.99 * len(wall)))], statistics.median(cpu_us)
 
 
+STREAMING_MODELS = {
+    # name: (RunConfig fields); both are setting 4, d = 30, n = 3 (weights random: latency only)
+    "paper-sized (hidden 256, conv 128)": {"hidden_dim": 256, "sequence_channels": 128},
+    "streaming-sized (hidden 128, conv 64)": {"hidden_dim": 128, "sequence_channels": 64},
+}
+
+
+def weight_megabytes(model: torch.nn.Module) -> float:
+    return sum(p.numel() * p.element_size() for p in model.parameters()) / 1e6
+
+
 def bench_streaming(repeats: int, rounds: int) -> dict[str, list[tuple[float, float, float]]]:
-    """Per candidate, one (median, p99, CPU median) per round; candidates interleaved frame by frame."""
+    """Per candidate, one (median, p99, CPU median) per round; candidates interleaved frame by frame.
+
+    Candidates: for the paper-sized model 4, (a) naive, (b) eager StreamingPredictor, (c) jit, (d) jit
+    with canonicalize="headset"; for the streaming-sized model 4 (configs/streaming/model4.toml), (c) and
+    (d). Each jit path is checked against the eager step of its own model before timing.
+    """
     torch.set_num_threads(1)
-    config = RunConfig(setting=4, latent_dim=30, num_blocks=3, device="cpu")
-    model = build_model(config, load_decoder=False).eval()
     poses = random_batch(1, 64).global_poses[0][:, list(HEAD_AND_HANDS)]  # [64, 3, 4, 4]
     frames = [poses[t] for t in range(64)]
-    history: list[torch.Tensor] = []
+    candidates = {}
+    for label, fields in STREAMING_MODELS.items():
+        config = RunConfig(setting=4, latent_dim=30, num_blocks=3, device="cpu", **fields)
+        model = build_model(config, load_decoder=False).eval()
+        jitted, ref = StreamingPredictor(model, jit=True), StreamingPredictor(model)
+        check = all(torch.allclose(jitted.step(f), ref.step(f), atol=1e-5) for f in frames * 2)
+        size = f"{weight_megabytes(model):.1f} MB"
+        if not candidates:  # the naive and eager ways on the paper-sized model only
+            history: list[torch.Tensor] = []
 
-    @torch.no_grad()
-    def naive(x):
-        f = torch.cat([x[:, :3, 3], x[:, :3, :3].flatten(-2)], -1).reshape(1, 36)
-        history.append(f)
-        del history[:-16]
-        h = torch.cat([history[0]] * (16 - len(history)) + history, 0)[None]
-        return model.decode(model.encode_features(h).loc)[0]
+            @torch.no_grad()
+            def naive(x, model=model, history=history):
+                f = torch.cat([x[:, :3, 3], x[:, :3, :3].flatten(-2)], -1).reshape(1, 36)
+                history.append(f)
+                del history[:-16]
+                h = torch.cat([history[0]] * (16 - len(history)) + history, 0)[None]
+                return model.decode(model.encode_features(h).loc)[0]
 
-    stream, jitted, ref = (
-        StreamingPredictor(model),
-        StreamingPredictor(model, jit=True),
-        StreamingPredictor(model),
-    )
-    check = all(torch.allclose(jitted.step(f), ref.step(f), atol=1e-5) for f in frames * 2)
-    candidates = {
-        "naive (re-encode 16 frames, no_grad)": naive,
-        "StreamingPredictor (inference_mode, ring buffer)": stream.step,
-        f"StreamingPredictor(jit=True) (matches eager: {check})": jitted.step,
-    }
+            candidates[f"{label}, {size}: naive (re-encode 16 frames, no_grad)"] = naive
+            candidates[f"{label}, {size}: StreamingPredictor (eager)"] = StreamingPredictor(model).step
+        candidates[f"{label}, {size}: StreamingPredictor(jit=True) (matches eager: {check})"] = jitted.step
+        # a live stream in world coordinates: canonicalised at the newest head pose inside the trace
+        world, world_ref = (StreamingPredictor(model, jit=j, canonicalize="headset") for j in (True, False))
+        check = all(torch.allclose(world.step(f), world_ref.step(f), atol=1e-4) for f in frames * 2)
+        candidates[f"{label}, {size}: jit=True, canonicalize='headset' (matches eager: {check})"] = world.step
     for fn in candidates.values():
         for f in frames:
             fn(f)  # warm-up
@@ -209,14 +232,15 @@ def main() -> None:
 
     if args.only in (None, "streaming"):
         print(
-            f"\nStreaming inference, model 4, batch 1, 1 thread (microseconds per frame), {args.rounds} rounds"
+            f"\nStreaming inference, model 4, batch 1, 1 thread (microseconds per frame), {args.rounds} rounds;"
+            " speed-up against the naive way"
         )
         results = bench_streaming(repeats, args.rounds)
         base = min(r[0] for r in next(iter(results.values())))
         for name, rows in results.items():
             medians = [r[0] for r in rows]
             print(
-                f"  {name:<56} median best {min(medians):6.0f} (rounds {min(medians):.0f}-{max(medians):.0f})"
+                f"  {name:<100} median best {min(medians):6.0f} (rounds {min(medians):.0f}-{max(medians):.0f})"
                 f"  p99 best {min(r[1] for r in rows):6.0f}  CPU-time median best {min(r[2] for r in rows):5.0f}"
                 f"  speed-up {base / min(medians):5.2f}x"
             )

@@ -65,6 +65,9 @@ class StreamingPredictor:
         )
         self.model = model.eval()
         self._core = _trace(_PackedCore(model), model) if jit else _StreamingCore(model)
+        self._headset_core = None  # jit + "headset": canonicalisation, embedding and core in one trace
+        if jit and canonicalize == "headset":
+            self._headset_core = _trace(_HeadsetCore(model, _PackedCore(model)), model, poses=True)
         self._ring: Tensor | None = None  # [1, 2T, E]: frame c at c % T and c % T + T
         self._count = 0
 
@@ -105,9 +108,11 @@ class StreamingPredictor:
             raise ValueError(
                 f"StreamingPredictor(canonicalize='headset'): step takes [3, 4, 4] poses, got {tuple(poses.shape)}"
             )
-        C = canonical_transform_from_reference(poses[0])
         model = self.model
         if not model.is_sequence_model:
+            if self._headset_core is not None:
+                return self._headset_core(poses[None])
+            C = canonical_transform_from_reference(poses[0])
             return se3.inverse(C) @ self._core(se3.to_features(C @ poses).reshape(1, 36))
         T = model.encoder.history
         if self._poses is None:
@@ -118,7 +123,11 @@ class StreamingPredictor:
         p = self._count % T
         self._poses[p] = poses
         self._poses[p + T] = poses
-        history = C @ self._poses[p + 1 : p + 1 + T]  # [T, 3, 4, 4], oldest first, in the frame of the newest
+        window = self._poses[p + 1 : p + 1 + T]  # [T, 3, 4, 4], oldest first
+        if self._headset_core is not None:
+            return self._headset_core(window)
+        C = canonical_transform_from_reference(poses[0])
+        history = C @ window  # in the frame of the newest head pose
         e = model.encoder.embed_frames(se3.to_features(history).reshape(T, 36))  # [T, E]
         return se3.inverse(C) @ self._core(e[None])
 
@@ -319,9 +328,37 @@ class _PackedCore(torch.nn.Module):
         return self.decoder(self.encoder(x))
 
 
-def _trace(core: torch.nn.Module, model: HmdVAE):
+class _HeadsetCore(torch.nn.Module):
+    """World-frame poses of the last T frames [T, 3, 4, 4] (T = 1 for per-frame models) -> world body [22, 4, 4].
+
+    As ``StreamingPredictor._step_headset`` without the jit: the canonical frame C of the newest head pose,
+    the T frames' features in it, the encoder's per-frame embedding (sequence models), the packed core,
+    and the body mapped back by C^-1, all in one trace.
+    """
+
+    def __init__(self, model: HmdVAE, core: _PackedCore):
+        super().__init__()
+        self.core = core
+        self.sequence = model.is_sequence_model
+        if self.sequence:
+            _buffers(self, zip(("w_embed", "b_embed"), _affine(model.encoder.embed), strict=True))
+
+    def forward(self, window: Tensor) -> Tensor:
+        C = canonical_transform_from_reference(window[-1, 0])
+        local = C @ window
+        x = torch.cat([local[..., :3, 3], local[..., :3, :3].flatten(-2)], -1).reshape(window.shape[0], 36)
+        body = self.core(torch.addmm(self.b_embed, x, self.w_embed)[None] if self.sequence else x)
+        R, t = C[:3, :3], C[:3, 3]
+        inverse = torch.cat([torch.cat([R.t(), -(R.t() @ t)[:, None]], 1), C[3:]], 0)  # C^-1 of a rigid C
+        return inverse @ body
+
+
+def _trace(core: torch.nn.Module, model: HmdVAE, poses: bool = False):
     device = next(model.parameters()).device
-    if model.is_sequence_model:
+    if poses:  # a window of world-frame head and hands poses
+        frames = model.encoder.history if model.is_sequence_model else 1
+        example = torch.eye(4, device=device).expand(frames, 3, 4, 4).contiguous()
+    elif model.is_sequence_model:
         example = torch.zeros(1, model.encoder.history, model.encoder.embed_dim, device=device)
     else:
         example = torch.zeros(1, 36, device=device)

@@ -210,7 +210,7 @@ def test_hmdvae_rejects_bad_setting():
         StreamingPredictor(build_model(tiny_config(0)))
 
 
-@pytest.mark.parametrize(("setting", "jit"), [(1, False), (2, False), (2, True)])
+@pytest.mark.parametrize(("setting", "jit"), [(1, False), (1, True), (2, False), (2, True)])
 def test_headset_streaming_matches_predict_and_is_equivariant_to_the_world_frame(setting, jit):
     """A live stream in world coordinates: each step canonicalises by the newest head pose, as in training."""
     data = tiny_data(frame="headset")
