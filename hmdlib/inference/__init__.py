@@ -23,6 +23,7 @@ from hmdlib.inference.diversity import (
     per_joint_spread,
     permutation_test,
     pose_features,
+    spread_and_error,
     spread_by_body_part,
 )
 from hmdlib.inference.errors import InferenceInputError
@@ -55,6 +56,7 @@ __all__ = [
     "per_joint_spread",
     "permutation_test",
     "pose_features",
+    "spread_and_error",
     "spread_by_body_part",
     "InferenceInputError",
     "HeadHandsLatentPosterior",

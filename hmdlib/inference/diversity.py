@@ -14,6 +14,10 @@ samples per observation and any leading batch dimensions. All functions are batc
   pooled sample ``w``:
   ``MMD_u^2 = 1/(n(n-1)) sum_{i != i'} k(x_i, x_i') + 1/(m(m-1)) sum_{j != j'} k(y_j, y_j') - 2/(n m) sum_ij k(x_i, y_j)``
   (can be slightly negative when the laws are equal).
+* :func:`spread_and_error`: is a sampler diverse *where the pose is ambiguous*? Per body part, the spread
+  of the samples beside the error of their mean (``spread / error`` is about 1 for a calibrated sampler: if
+  the truth were one more draw, its distance to the sample mean would be distributed as a sample's), and
+  the rank correlation over examples between spread and error (> 0: more spread where the error is larger).
 * :func:`permutation_test`: p-value of either statistic under the null of equal laws, by re-splitting the
   pooled sample at random: ``p = (1 + #{T_perm >= T_obs}) / (1 + P)``.
 """
@@ -45,7 +49,13 @@ __all__ = [
     "head_hands_fit",
     "coverage",
     "Coverage",
+    "spread_and_error",
+    "BODY_PARTS",
 ]
+
+BODY_PARTS = {"legs": LEGS, "upper_body": UPPER_BODY, "head_and_hands": HEAD_AND_HANDS}
+"""The joint groups :func:`spread_and_error` reports: the legs (least determined by a headset), the upper
+body, and the three observed joints (which a good sampler keeps where they were observed)."""
 
 
 def joint_positions(poses: Tensor) -> Tensor:
@@ -281,3 +291,46 @@ def coverage(
     errors = torch.linalg.vector_norm(p - t.unsqueeze(-3), dim=-1).mean(-1)
     best = errors.min(-1)
     return Coverage(errors, best.values, best.indices, (errors <= threshold).to(errors.dtype).mean(-1))
+
+
+def spread_and_error(
+    samples: Tensor, truth: Tensor, center: Tensor | None = None
+) -> dict[str, dict[str, float]]:
+    """Spread of samples against the error of their centre, per body part of :data:`BODY_PARTS` and ``"all"``.
+
+    samples: (N, S, 22, 4, 4 | 3), S >= 2 samples for each of N examples; truth: (N, 22, 4, 4 | 3);
+    center: (N, 22, ...) the point estimate whose error is compared (default: the sample mean; pass the
+    decoded posterior mean to score that). Returns, per part, in metres: ``spread`` (mean of
+    :func:`per_joint_spread`), ``error`` (mean distance of the truth to the centre), ``ratio`` =
+    spread / error (<< 1: over-confident; a calibrated sampler, scored against its own sample mean, gives
+    ``sqrt((S - 1) / (S + 1))``, 0.90 at S = 10, since both distances then have Gaussian scales
+    ``sigma sqrt(1 -+ 1/S)``), and ``rank_correlation`` (Spearman, over
+    the N examples, of the part's mean spread and mean error; NaN when either is constant).
+    """
+    from scipy.stats import spearmanr
+
+    p, t = joint_positions(samples), joint_positions(truth)
+    if p.ndim != 4 or p.shape[1] < 2 or t.shape != (p.shape[0], *p.shape[2:]) or p.shape[-2] != 22:
+        raise InferenceInputError(
+            f"samples must be (N, S >= 2, 22, .) and truth (N, 22, .), got {tuple(samples.shape)}, {tuple(truth.shape)}"
+        )
+    mean = p.mean(1)
+    c = mean if center is None else joint_positions(center)
+    if c.shape != t.shape:
+        raise InferenceInputError(
+            f"center must have the shape of truth {tuple(t.shape)}, got {tuple(c.shape)}"
+        )
+    spread = torch.linalg.vector_norm(p - mean[:, None], dim=-1).mean(1)  # (N, 22)
+    error = torch.linalg.vector_norm(t - c, dim=-1)  # (N, 22)
+    out: dict[str, dict[str, float]] = {}
+    for part, joints in {**BODY_PARTS, "all": tuple(range(22))}.items():
+        sp, er = spread[:, list(joints)].mean(-1).double(), error[:, list(joints)].mean(-1).double()
+        constant = bool((sp == sp[0]).all() or (er == er[0]).all())
+        rho = float("nan") if constant else float(spearmanr(sp.cpu().numpy(), er.cpu().numpy())[0])
+        out[part] = {
+            "spread": float(sp.mean()),
+            "error": float(er.mean()),
+            "ratio": float(sp.mean() / er.mean()),
+            "rank_correlation": rho,
+        }
+    return out

@@ -128,3 +128,44 @@ def test_head_hands_fit_and_coverage():
     assert int(legs.best_index) == 0 and float(legs.min_error) == pytest.approx(0.01)
     with pytest.raises(InferenceInputError, match="disagree"):
         coverage(samples, truth[:21])
+
+
+def test_spread_and_error_is_one_for_a_calibrated_sampler_and_tracks_the_ambiguity():
+    """Truth and samples drawn from one Gaussian per example: spread = error (ratio 1); samples 10x too
+    narrow: ratio 0.1; a scale that varies over the examples gives a positive rank correlation."""
+    from hmdlib.inference import spread_and_error
+
+    g = torch.Generator().manual_seed(0)
+    n, s = 400, 8
+    scale = torch.empty(n, 1, 1).uniform_(0.01, 0.05, generator=g)  # per example: the "ambiguity"
+    legs_scale = torch.ones(22, 1)
+    legs_scale[list(LEGS)] = 3.0  # legs three times as ambiguous as the rest
+    mean = torch.as_tensor(REST_JOINTS, dtype=torch.float32)
+    truth = mean + scale * legs_scale * torch.randn(n, 22, 3, generator=g)
+    samples = mean + (scale * legs_scale)[:, None] * torch.randn(n, s, 22, 3, generator=g)
+    report = spread_and_error(samples, truth)
+    # against the *sample* mean: spread scale sigma sqrt(1 - 1/S), error scale sigma sqrt(1 + 1/S)
+    for part in ("legs", "upper_body", "head_and_hands", "all"):
+        assert report[part]["ratio"] == pytest.approx(math.sqrt((s - 1) / (s + 1)), abs=0.03)
+        assert report[part]["rank_correlation"] > 0.6
+    assert report["legs"]["spread"] / report["upper_body"]["spread"] == pytest.approx(3.0, rel=0.05)
+    narrow = spread_and_error(mean + 0.1 * (samples - mean), truth, center=mean.expand(n, 22, 3))
+    assert narrow["all"]["ratio"] == pytest.approx(0.1 * math.sqrt((s - 1) / s), rel=0.03)
+    # poses work as positions do; a constant spread has no rank correlation
+    same = spread_and_error(poses_from_positions(samples[:5]), poses_from_positions(truth[:5]))
+    assert same["legs"]["spread"] == pytest.approx(
+        spread_and_error(samples[:5], truth[:5])["legs"]["spread"], rel=1e-6
+    )
+    frozen = spread_and_error(mean.expand(3, 2, 22, 3), truth[:3])
+    assert frozen["all"]["spread"] == 0.0 and math.isnan(frozen["all"]["rank_correlation"])
+
+
+def test_spread_and_error_rejects_bad_shapes():
+    from hmdlib.inference import spread_and_error
+
+    with pytest.raises(InferenceInputError, match="samples must be"):
+        spread_and_error(torch.zeros(4, 1, 22, 3), torch.zeros(4, 22, 3))
+    with pytest.raises(InferenceInputError, match="samples must be"):
+        spread_and_error(torch.zeros(4, 5, 22, 3), torch.zeros(3, 22, 3))
+    with pytest.raises(InferenceInputError, match="center"):
+        spread_and_error(torch.zeros(4, 5, 22, 3), torch.zeros(4, 22, 3), center=torch.zeros(4, 21, 3))
