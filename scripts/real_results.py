@@ -246,20 +246,25 @@ def metrics_of(pred, windows) -> dict:
 
 @torch.no_grad()
 def diversity_of(model, windows, num_samples: int, seed: int) -> dict:
-    """APD and per-part spread of ``num_samples`` samples of q(z|x), and the best-of-S error, at a few frames."""
-    from hmdlib.inference.diversity import average_pairwise_distance, spread_by_body_part
+    """APD and per-part spread of ``num_samples`` samples of q(z|x), and the best-of-S error, at a few frames;
+    ``spread_vs_error``: per body part, the spread beside the error of the decoded posterior mean, their
+    ratio and their rank correlation over the frames (hmdlib.inference.spread_and_error)."""
+    from hmdlib.inference.diversity import average_pairwise_distance, spread_and_error, spread_by_body_part
     from hmdlib.skeleton import LEGS
 
     frames = [f for f in DIVERSITY_FRAMES if f < windows.length]
     g = torch.Generator().manual_seed(seed)
     samples = predict_per_frame(model, windows, num_samples, g, frames)  # [S, N, n, 22, 4, 4]
+    mean = predict_per_frame(model, windows, 0, frames=frames)  # [N, n, 22, 4, 4]
     truth = test_targets(windows)[:, frames]
     s = samples.movedim(0, 2)  # [N, n, S, 22, 4, 4]
     spread = spread_by_body_part(s)
     err = torch.linalg.vector_norm(
         se3.translation(s) - se3.translation(truth)[:, :, None], dim=-1
     )  # [N,n,S,22]
+    calibration = spread_and_error(s.flatten(0, 1), truth.flatten(0, 1), center=mean.flatten(0, 1))
     return {
+        "spread_vs_error": calibration,
         "num_samples": num_samples,
         "apd_cm": 100 * float(average_pairwise_distance(s).mean()),
         "legs_apd_cm": 100 * float(average_pairwise_distance(s, LEGS).mean()),
@@ -437,6 +442,63 @@ def cmd_beta_check(args) -> None:
             out / "beta_check.json",
             {"setting": args.setting, "epochs": args.epochs, "frame": args.frame, "rows": rows},
         )
+
+
+def cmd_diversity(args) -> None:
+    """Diversity where the pose is ambiguous, for trained checkpoints, on the Bandai test windows."""
+    from hmdlib.training import load_checkpoint
+
+    torch.set_num_threads(args.threads)
+    data = prepare_bandai(args, args.frame)
+    test = thin(data.test, args.limit_windows) if args.limit_windows else data.test
+    path = Path(args.out) / args.frame / "diversity.json"
+    rows = json.loads(path.read_text()) if path.exists() else {}
+    for spec in args.checkpoints:
+        name, _, checkpoint = spec.partition("=")
+        if not checkpoint:
+            raise ConfigError(f"--checkpoints: expected NAME=PATH, got {spec!r}")
+        model, config, meta = load_checkpoint(checkpoint)
+        if model.setting == 0:
+            raise ConfigError(
+                f"--checkpoints {name}: {checkpoint} is a model-0 checkpoint (no headset input)"
+            )
+        t0 = time.perf_counter()
+        div = diversity_of(model, test, args.num_samples, args.seed)
+        m = metrics_of(predict_per_frame(model, test), test)
+        rows[name] = {
+            "checkpoint": str(checkpoint),
+            "setting": model.setting,
+            "beta": config.beta,
+            "objective": config.objective,
+            "likelihood": config.likelihood,
+            "epochs": len(meta["history"]),
+            "test_windows": len(test),
+            "mpjpe_cm": m["mpjpe_cm"],
+            "legs_cm": m["legs_position_error_cm"],
+            **div,
+        }
+        log(f"{name}: {time.perf_counter() - t0:.0f} s; {rows[name]}")
+        write_json(path, rows)
+    print(calibration_table(rows))
+
+
+def calibration_table(rows: dict) -> str:
+    """Markdown: accuracy of the posterior mean and how the spread of samples compares with its error."""
+    lines = [
+        "| model | MPJPE cm | legs cm | legs spread / error cm | upper-body spread / error cm "
+        "| head+hands spread / error cm | legs ratio | upper ratio | legs rank corr. |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        c = r["spread_vs_error"]
+        part = {k: c[k] for k in ("legs", "upper_body", "head_and_hands")}
+        lines.append(
+            f"| {name} | {r['mpjpe_cm']:.2f} | {r['legs_cm']:.2f} | "
+            + " | ".join(f"{100 * v['spread']:.2f} / {100 * v['error']:.2f}" for v in part.values())
+            + f" | {part['legs']['ratio']:.2f} | {part['upper_body']['ratio']:.2f} "
+            f"| {part['legs']['rank_correlation']:.2f} |"
+        )
+    return "\n".join(lines)
 
 
 # ---- report -------------------------------------------------------------------------------------------------
@@ -654,6 +716,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--epochs", type=int, default=3)
     b.add_argument("--setting", type=int, default=2, choices=MODELS[1:])
     b.set_defaults(func=cmd_beta_check)
+
+    d = sub.add_parser("diversity", help="spread of samples vs error, per body part, for checkpoints")
+    common(d)
+    d.add_argument(
+        "--checkpoints", nargs="+", required=True, metavar="NAME=PATH", help="trained models 1-4 to compare"
+    )
+    d.set_defaults(func=cmd_diversity)
 
     rep = sub.add_parser("report", help="markdown tables (and a figure) from the results")
     rep.add_argument("--out", type=Path, default=DEFAULT_OUT)

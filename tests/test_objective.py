@@ -134,3 +134,31 @@ def test_iwae_rejects_zero_samples(tiny_model_and_batch):
     model, batch = tiny_model_and_batch
     with pytest.raises(ValueError, match="num_samples"):
         iwae_bound(model, batch, 0)
+
+
+def test_elbo_and_iwae_restricted_to_the_observed_joints(tiny_model_and_batch):
+    """likelihood_joints sums log p over those joints only; the reported errors stay over all 22."""
+    from hmdlib.skeleton import HEAD_AND_HANDS
+
+    model, batch = tiny_model_and_batch
+    full = elbo_terms(model, batch, num_samples=3, generator=torch.Generator().manual_seed(2))
+    part = elbo_terms(
+        model,
+        batch,
+        num_samples=3,
+        generator=torch.Generator().manual_seed(2),
+        likelihood_joints=HEAD_AND_HANDS,
+    )
+    with torch.no_grad():
+        q = model.encode(batch)
+        z = sample_latents(q, 3, torch.Generator().manual_seed(2))
+        per_joint = joint_log_likelihood(model.decode(z), model.targets(batch))  # [S, B, L, 22]
+    expected = per_joint[..., list(HEAD_AND_HANDS)].sum(-1).mean()
+    assert part["reconstruction"].item() == pytest.approx(expected.item(), rel=1e-5)
+    assert full["reconstruction"].item() == pytest.approx(per_joint.sum(-1).mean().item(), rel=1e-5)
+    assert part["kl"].item() == pytest.approx(full["kl"].item(), rel=1e-6)
+    torch.testing.assert_close(part["position_error_per_joint"], full["position_error_per_joint"])
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    iw_part = iwae_bound(model, batch, 4, g1, likelihood_joints=HEAD_AND_HANDS)
+    iw_full = iwae_bound(model, batch, 4, g2)
+    assert (iw_part > iw_full).all()  # fewer (negative, concentrated) log-density terms

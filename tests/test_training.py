@@ -45,6 +45,24 @@ def test_shipped_configs_load(name):
         assert config.decoder_checkpoint
 
 
+def test_streaming_configs_pair_a_model0_with_its_model4():
+    """configs/streaming: a headset-frame model 4 whose frozen decoder is the streaming model 0's size."""
+    from hmdlib.models import build_model
+
+    model0 = RunConfig.from_toml(ROOT / "configs" / "streaming" / "model0.toml")
+    model4 = RunConfig.from_toml(ROOT / "configs" / "streaming" / "model4.toml")
+    assert (model0.setting, model4.setting) == (0, 4)
+    assert model0.frame == model4.frame == "headset"
+    assert model4.decoder_checkpoint.endswith(f"{model0.name}/checkpoint.pt")
+    for field in ("latent_dim", "num_blocks", "hidden_dim", "activation", "normalization"):
+        assert getattr(model0, field) == getattr(model4, field)
+    # smaller than the paper-sized model 4: under 2 MB of float32 weights (docs/models.md, "Streaming")
+    paper = build_model(RunConfig.from_toml(ROOT / "configs" / "model4.toml"), load_decoder=False)
+    small = build_model(model4, load_decoder=False)
+    size = lambda m: 4 * sum(p.numel() for p in m.parameters())  # noqa: E731
+    assert size(small) < 2e6 < size(paper)
+
+
 def test_config_overrides_and_errors(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text('setting = 2\nbeta = 1\nframe = "pelvis"\n')
@@ -76,6 +94,42 @@ def test_config_roundtrip_and_identity():
     assert RunConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
     assert config.replace(device="cuda").identity_hash() == config.identity_hash()
     assert config.replace(beta=0.6).identity_hash() != config.identity_hash()
+
+
+def test_added_fields_keep_earlier_identities_and_validate():
+    """A field added later (ADDED_FIELDS) enters the identity hash only when set away from its default."""
+    import hashlib
+
+    from hmdlib.training.config import ADDED_FIELDS, RUNTIME_FIELDS
+
+    config = tiny(4)
+    before = {k: v for k, v in config.to_dict().items() if k not in RUNTIME_FIELDS and k not in ADDED_FIELDS}
+    digest = hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()
+    assert config.identity_hash() == digest
+    observed = config.replace(likelihood="head_and_hands")
+    assert observed.identity_hash() != digest and observed.likelihood_joints == (15, 20, 21)
+    assert config.likelihood_joints is None
+    for setting in (0, 1, 2):
+        with pytest.raises(ConfigError, match="likelihood.*settings 3 and 4"):
+            tiny(setting, likelihood="head_and_hands")
+    with pytest.raises(ConfigError, match="likelihood"):
+        tiny(4, likelihood="legs")
+
+
+def test_head_and_hands_likelihood_trains_the_encoder_of_model_4(tmp_path):
+    """The observed-joints objective: the validation reconstruction counts 3 joints, the errors all 22."""
+    data = tiny_training_data()
+    model0 = train(tiny(0, max_epochs=1), data, tmp_path / "m0")
+    config = tiny(
+        4, max_epochs=2, beta=1.0, likelihood="head_and_hands", decoder_checkpoint=str(model0.checkpoint_path)
+    )
+    result = train(config, data, tmp_path / "m4")
+    full = train(config.replace(likelihood="full_body"), data, tmp_path / "m4_full")
+    last, last_full = result.history[-1], full.history[-1]
+    assert last["val_reconstruction"] > last_full["val_reconstruction"]  # 3 terms instead of 22
+    assert len(result.metrics["position_error_per_joint"]) == 22
+    payload = torch.load(result.checkpoint_path, weights_only=True)
+    assert payload["config"]["likelihood"] == "head_and_hands"
 
 
 # ---- training ------------------------------------------------------------------------------------------
@@ -224,3 +278,66 @@ def test_cli_train(tmp_path, monkeypatch, capsys):
     assert "unknown field" in capsys.readouterr().err
     assert hmd_main(["train", "--set", "beta=0.5", "--print-config"]) == 0
     assert json.loads(capsys.readouterr().out)["beta"] == 0.5
+
+
+def test_posterior_matching_fits_the_encoder_to_model0_posteriors(tmp_path):
+    """objective="posterior_matching": loss = mean KL(q_0(z | x) || q(z | f(x))) with model 0's encoder,
+    which training lowers; the decoder stays frozen and the teacher is not part of the model."""
+    from torch.distributions import kl_divergence
+
+    from hmdlib.objective import posterior_matching_terms
+    from hmdlib.training import objective_function
+
+    data = tiny_training_data()
+    model0 = train(tiny(0, max_epochs=1), data, tmp_path / "m0")
+    config = tiny(
+        4,
+        max_epochs=3,
+        lr=3e-3,
+        objective="posterior_matching",
+        decoder_checkpoint=str(model0.checkpoint_path),
+    )
+    assert config.identity_hash() != config.replace(objective="elbo").identity_hash()
+    result = train(config, data, tmp_path / "m4")
+    losses = [h["val_loss"] for h in result.history]
+    assert losses[-1] < losses[0]
+    assert not any(k.startswith("teacher") for k in result.model.state_dict())
+    for k, v in result.model.decoder.state_dict().items():
+        assert torch.equal(v, model0.model.decoder.state_dict()[k])
+    batch = data.validation.batch(torch.arange(4))
+    terms = objective_function(config)(result.model, batch, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        q0 = model0.model.encode_features(result.model.target_body_features(batch))
+        q = result.model.encode(batch)
+        expected = kl_divergence(q0, q).sum(-1).mean()
+    assert terms["loss"].item() == pytest.approx(expected.item(), rel=1e-5)
+    assert set(loop_module.SCALAR_TERMS) <= set(terms) and terms["position_error_per_joint"].shape == (22,)
+    assert posterior_matching_terms.__module__ == "hmdlib.objective.posterior_matching"
+    for setting in (0, 1, 2):
+        with pytest.raises(ConfigError, match="posterior matching"):
+            tiny(setting, objective="posterior_matching")
+
+
+def test_matched_variance_fits_the_mean_by_the_likelihood_and_the_spread_by_matching(tmp_path):
+    """objective="matched_variance": loss = KL(q_0 || N(stop_grad(mu), sigma)) - log p(x | G(mu))."""
+    from torch.distributions import kl_divergence
+
+    from hmdlib.objective import log_likelihood, posterior_matching_terms
+    from hmdlib.training import objective_function
+
+    data = tiny_training_data()
+    model0 = train(tiny(0, max_epochs=1), data, tmp_path / "m0")
+    config = tiny(3, objective="matched_variance", decoder_checkpoint=str(model0.checkpoint_path))
+    model = train(config.replace(max_epochs=1), data).model
+    batch = data.validation.batch(torch.arange(3))
+    terms = objective_function(config)(model, batch, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        q0 = model0.model.encode_features(model.target_body_features(batch))
+        q = model.encode(batch)
+        expected = (
+            kl_divergence(q0, q).sum(-1).mean()
+            - log_likelihood(model.decode(q.loc), model.targets(batch)).mean()
+        )
+    assert terms["loss"].item() == pytest.approx(expected.item(), rel=1e-4)
+    with pytest.raises(ValueError, match="mean_from"):
+        posterior_matching_terms(model, model0.model.encoder, batch, mean_from="prior")

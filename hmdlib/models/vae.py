@@ -99,6 +99,12 @@ class HmdVAE(nn.Module):
             hh = hh[:, -T:]
         return hh
 
+    def target_body_features(self, batch: WindowBatchLike) -> Tensor:
+        """Model 0's encoder input (264 body features) of the frames :meth:`targets` returns: [B, 264]
+        (sequence models) or [B, L', 264]."""
+        body = batch.body_features().flatten(-2)
+        return body[:, -1] if self.is_sequence_model else self._frames(body)
+
     def targets(self, batch: WindowBatchLike) -> Tensor:
         """Poses to generate: [B, L', 22, 4, 4] for per-frame models, the last frame [B, 22, 4, 4] otherwise."""
         poses = batch.global_poses

@@ -1,4 +1,5 @@
-"""The beta-VAE objective of Eq. (7) with the SE(3) likelihood, and the importance-weighted bound."""
+"""The beta-VAE objective of Eq. (7) with the SE(3) likelihood, the importance-weighted bound,
+and posterior matching (ours) for the encoders of settings 3 and 4."""
 
 from hmdlib.objective.elbo import (
     elbo_terms,
@@ -9,6 +10,7 @@ from hmdlib.objective.elbo import (
     sample_latents,
     se3_log_normalizer,
 )
+from hmdlib.objective.posterior_matching import posterior_matching_terms
 
 __all__ = [
     "elbo_terms",
@@ -16,6 +18,7 @@ __all__ = [
     "joint_log_likelihood",
     "kl_to_standard_normal",
     "log_likelihood",
+    "posterior_matching_terms",
     "sample_latents",
     "se3_log_normalizer",
 ]

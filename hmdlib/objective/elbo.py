@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 
 import torch
 from torch.distributions import Normal
@@ -111,6 +112,16 @@ def sample_latents(q: Normal, num_samples: int, generator: torch.Generator | Non
     return q.loc + q.scale * eps
 
 
+def _summed_log_likelihood(
+    t2: Tensor, theta2: Tensor, s1: float, s2: float, joints: Sequence[int] | None
+) -> Tensor:
+    """Per-joint terms [..., 22] -> ``sum_j log p(P_j | M_j)`` over ``joints`` (None: all) [...]"""
+    if joints is not None:
+        index = list(joints)
+        t2, theta2 = t2[..., index], theta2[..., index]
+    return _log_likelihood_from_terms(t2, theta2, s1, s2).sum(-1)
+
+
 def elbo_terms(
     model,
     batch,
@@ -119,11 +130,14 @@ def elbo_terms(
     generator: torch.Generator | None = None,
     sigma_translation: float = SIGMA_TRANSLATION,
     sigma_rotation: float = SIGMA_ROTATION,
+    likelihood_joints: Sequence[int] | None = None,
 ) -> dict[str, Tensor]:
     """The terms of Eq. (7) on one batch, averaged over its examples.
 
     model: an :class:`~hmdlib.models.HmdVAE`; batch: a ``WindowBatch`` on the model's device;
-    generator: for the reparameterisation noise, on the model's device.
+    generator: for the reparameterisation noise, on the model's device; likelihood_joints: the joints
+    summed in ``log p(x | z)`` (None: all 22, the paper's; :attr:`RunConfig.likelihood_joints`). The
+    errors are reported over all 22 joints either way.
     Returns a dict of tensors:
 
     * ``loss``: ``-mean(L_beta)``, the quantity to minimise (differentiable);
@@ -138,7 +152,7 @@ def elbo_terms(
     target = model.targets(batch)
     z = sample_latents(q, num_samples, generator)  # [S, ..., d]
     t2, theta2 = _decoded_distance_terms(model, z, target)  # [S, ..., 22]
-    log_lik = _log_likelihood_from_terms(t2, theta2, sigma_translation, sigma_rotation).sum(-1)
+    log_lik = _summed_log_likelihood(t2, theta2, sigma_translation, sigma_rotation, likelihood_joints)
     reconstruction = log_lik.mean(0).mean()
     kl = kl_to_standard_normal(q).mean()
     with torch.no_grad():
@@ -165,10 +179,11 @@ def iwae_bound(
     sigma_translation: float = SIGMA_TRANSLATION,
     sigma_rotation: float = SIGMA_ROTATION,
     chunk_size: int = 64,
+    likelihood_joints: Sequence[int] | None = None,
 ) -> Tensor:
     """Importance-weighted bound ``L_K`` per example (K = ``num_samples``), in nats.
 
-    Draws in chunks of ``chunk_size`` samples to bound memory. Returns [B, L] (per-frame models) or [B].
+    likelihood_joints: as in :func:`elbo_terms` (None: all 22 joints). Draws in chunks of ``chunk_size`` samples to bound memory. Returns [B, L] (per-frame models) or [B].
     """
     if num_samples < 1:
         raise ValueError(f"num_samples must be >= 1, got {num_samples}")
@@ -180,7 +195,7 @@ def iwae_bound(
         z = sample_latents(q, min(chunk_size, num_samples - start), generator)
         t2, theta2 = _decoded_distance_terms(model, z, target)
         log_w = (
-            _log_likelihood_from_terms(t2, theta2, sigma_translation, sigma_rotation).sum(-1)
+            _summed_log_likelihood(t2, theta2, sigma_translation, sigma_rotation, likelihood_joints)
             + prior.log_prob(z).sum(-1)
             - q.log_prob(z).sum(-1)
         )

@@ -34,6 +34,7 @@ __all__ = [
     "read_checkpoint",
     "load_checkpoint",
     "load_decoder_state",
+    "load_model0_state",
 ]
 
 CHECKPOINT_FORMAT = "hmdlib-checkpoint-v1"
@@ -150,6 +151,17 @@ def load_decoder_state(path: str | Path, config) -> dict[str, torch.Tensor]:
 
     Raises CheckpointError when the file is not a model-0 checkpoint or its decoder differs in shape.
     """
+    return load_model0_state(path, config, "decoder")
+
+
+def load_model0_state(path: str | Path, config, part: str) -> dict[str, torch.Tensor]:
+    """The ``part`` ("decoder" or "encoder") weights of a setting-0 checkpoint whose hyperparameters and
+    frame match ``config``; the encoder is the full-body teacher of posterior matching.
+
+    Raises CheckpointError when the file is not a model-0 checkpoint or does not fit ``config``.
+    """
+    if part not in ("decoder", "encoder"):
+        raise ValueError(f"part must be 'decoder' or 'encoder', got {part!r}")
     path = Path(path)
     payload = read_checkpoint(path)
     source = _config_from(payload, path)
@@ -178,5 +190,5 @@ def load_decoder_state(path: str | Path, config) -> dict[str, torch.Tensor]:
         raise CheckpointError(
             f"decoder checkpoint {path} was trained in the {source.frame!r} frame, not {config.frame!r}"
         )
-    prefix = "decoder."
+    prefix = f"{part}."
     return {k[len(prefix) :]: v for k, v in payload["model_state"].items() if k.startswith(prefix)}

@@ -26,6 +26,7 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 from hmdlib.errors import ConfigError
+from hmdlib.skeleton import HEAD_AND_HANDS
 
 __all__ = ["RunConfig", "SETTINGS", "load_config", "parse_override", "PAPER_GRID"]
 
@@ -46,9 +47,16 @@ _NORMALIZATIONS = ("none", "layer")
 _FRAMES = ("pelvis", "headset")
 _SOURCES = ("synthetic", "real")
 _DEVICES_PREFIX = ("auto", "cpu", "cuda", "mps")
+_LIKELIHOODS = ("full_body", "head_and_hands")
+_OBJECTIVES = ("elbo", "posterior_matching", "matched_variance")
 
 # fields that change where/how a run executes, not what it computes
 RUNTIME_FIELDS = ("device",)
+
+ADDED_FIELDS = {"likelihood": "full_body", "objective": "elbo"}
+"""Fields added after the first release, with their defaults: :meth:`RunConfig.identity_hash` includes one only
+when it differs from its default, so every run configured before it existed keeps its identity (its cache
+entries and finished sweep runs stay valid)."""
 
 
 @dataclass(frozen=True)
@@ -62,7 +70,15 @@ class RunConfig:
     ``frame_step`` (per-frame models train on every k-th frame of each window, ending at the last: with
     the data's window stride of 4, k = 4 sees every frame about once per epoch instead of 4 times).
 
-    Objective (Eq. 7): ``beta``, ``num_samples`` S, ``sigma_translation`` s1 (m), ``sigma_rotation`` s2 (rad).
+    Objective (Eq. 7): ``beta``, ``num_samples`` S, ``sigma_translation`` s1 (m), ``sigma_rotation`` s2 (rad),
+    ``likelihood``: the joints of ``log p(x | z)``. ``"full_body"`` (the paper's: all 22) or, for settings 3
+    and 4 only (frozen decoder), ``"head_and_hands"`` (ours): the likelihood of the observed joints alone, so
+    that with beta = 1 the encoder fits the posterior ``p(z | head, hands)`` of model 0's generative model
+    (prior N(0, I), frozen decoder) instead of regressing the full body; docs/models.md.
+    ``objective``: ``"elbo"`` (Eq. 7, the paper's) or, for settings 3 and 4, ``"posterior_matching"``
+    (ours, :mod:`hmdlib.objective.posterior_matching`): fit the encoder to model 0's full-body posteriors
+    ``q_0(z | x)`` from ``decoder_checkpoint`` by ``KL(q_0 || q)``, so that its spread is the ambiguity of
+    the body given the headset; ``beta``, ``num_samples`` and ``likelihood`` are then not used.
 
     Optimisation: ``lr``, ``batch_size``, ``max_epochs``, ``patience`` (epochs without a better validation
     loss before stopping; 0 disables early stopping), ``weight_decay``, ``grad_clip_norm`` (0 = off),
@@ -90,6 +106,8 @@ class RunConfig:
     num_samples: int = 1
     sigma_translation: float = 0.02
     sigma_rotation: float = 0.1
+    likelihood: str = "full_body"
+    objective: str = "elbo"
     lr: float = 1e-3
     batch_size: int = 256
     max_epochs: int = 100
@@ -153,6 +171,21 @@ class RunConfig:
         for name in ("beta", "weight_decay", "grad_clip_norm"):
             if getattr(self, name) < 0:
                 raise bad(name, "must be >= 0")
+        if self.likelihood not in _LIKELIHOODS:
+            raise bad("likelihood", f"must be one of {_LIKELIHOODS}")
+        if self.likelihood != "full_body" and not self.has_frozen_decoder:
+            raise bad(
+                "likelihood",
+                "only settings 3 and 4 (frozen decoder) can drop joints from the likelihood: "
+                "a trained decoder would never learn the joints left out",
+            )
+        if self.objective not in _OBJECTIVES:
+            raise bad("objective", f"must be one of {_OBJECTIVES}")
+        if self.objective != "elbo" and not self.has_frozen_decoder:
+            raise bad(
+                "objective",
+                "posterior matching needs model 0's encoder and decoder: settings 3 and 4 only",
+            )
         if self.activation not in _ACTIVATIONS:
             raise bad("activation", f"must be one of {_ACTIVATIONS}")
         if self.normalization not in _NORMALIZATIONS:
@@ -176,6 +209,11 @@ class RunConfig:
     def has_frozen_decoder(self) -> bool:
         """Settings 3 and 4 reuse model 0's decoder, frozen."""
         return self.setting in (3, 4)
+
+    @property
+    def likelihood_joints(self) -> tuple[int, ...] | None:
+        """The joints summed in ``log p(x | z)``: None for all 22, else the head and hands."""
+        return None if self.likelihood == "full_body" else HEAD_AND_HANDS
 
     # ---- (de)serialisation ------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -232,7 +270,11 @@ class RunConfig:
 
     def identity_hash(self) -> str:
         """SHA-256 of the fields that define what is computed (all but :data:`RUNTIME_FIELDS`)."""
-        values = {k: v for k, v in self.to_dict().items() if k not in RUNTIME_FIELDS}
+        values = {
+            k: v
+            for k, v in self.to_dict().items()
+            if k not in RUNTIME_FIELDS and not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])
+        }
         return hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()
 
 

@@ -22,11 +22,13 @@ import torch
 from hmdlib.errors import CheckpointError
 from hmdlib.models.vae import HmdVAE, build_model
 from hmdlib.objective.elbo import elbo_terms, iwae_bound
+from hmdlib.objective.posterior_matching import posterior_matching_terms
 from hmdlib.training.checkpoint import (
     CHECKPOINT_FORMAT,
     code_version,
     file_sha256,
     load_checkpoint,
+    load_model0_state,
     read_checkpoint,
     save_checkpoint,
 )
@@ -38,6 +40,7 @@ __all__ = [
     "SCALAR_TERMS",
     "resolve_device",
     "evaluate_objective",
+    "objective_function",
     "train",
     "train_or_load",
 ]
@@ -75,6 +78,56 @@ def _decoder_sha(config: RunConfig) -> str:
     return file_sha256(config.decoder_checkpoint) if config.has_frozen_decoder else ""
 
 
+ObjectiveFn = Callable[[HmdVAE, Any, "torch.Generator | None"], dict[str, torch.Tensor]]
+
+
+def objective_function(config: RunConfig, device: torch.device | str = "cpu") -> ObjectiveFn:
+    """``terms(model, batch, generator)`` of the config's objective: Eq. (7) (:func:`elbo_terms`) or
+    posterior matching (:func:`posterior_matching_terms`, with model 0's encoder loaded, frozen, from
+    ``config.decoder_checkpoint``)."""
+    if config.objective == "elbo":
+
+        def terms(model, batch, generator):
+            return elbo_terms(
+                model,
+                batch,
+                config.beta,
+                config.num_samples,
+                generator,
+                config.sigma_translation,
+                config.sigma_rotation,
+                config.likelihood_joints,
+            )
+
+        return terms
+    from hmdlib.models.encoders import PoseEncoder
+    from hmdlib.models.vae import BODY_DIM
+
+    teacher = PoseEncoder(
+        BODY_DIM,
+        config.latent_dim,
+        config.num_blocks,
+        config.hidden_dim,
+        activation=config.activation,
+        normalization=config.normalization,
+    )
+    teacher.load_state_dict(load_model0_state(config.decoder_checkpoint, config, "encoder"), strict=True)
+    teacher.requires_grad_(False).eval().to(device)
+
+    def matching(model, batch, generator):
+        return posterior_matching_terms(
+            model,
+            teacher,
+            batch,
+            generator,
+            config.sigma_translation,
+            config.sigma_rotation,
+            mean_from="likelihood" if config.objective == "matched_variance" else "posterior",
+        )
+
+    return matching
+
+
 @torch.no_grad()
 def evaluate_objective(
     model: HmdVAE,
@@ -83,31 +136,32 @@ def evaluate_objective(
     generator: torch.Generator | None = None,
     batch_size: int | None = None,
     iwae_samples: int = 0,
+    objective: ObjectiveFn | None = None,
 ) -> dict[str, Any]:
     """The terms of Eq. (7) averaged over all examples of ``windows`` (a ``MotionWindows``).
 
     With ``iwae_samples = K > 0`` adds ``iwae`` (the K-sample bound, mean per example). Per-joint errors come
-    back as lists of 22 floats.
+    back as lists of 22 floats. objective: from :func:`objective_function` (built from ``config`` if None).
     """
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
+    if objective is None:
+        objective = objective_function(config, device)
     totals: dict[str, Any] = {}
     count = 0
     for batch in windows.iterate(batch_size or config.batch_size, shuffle=False):
         batch = batch.to(device)
-        terms = elbo_terms(
-            model,
-            batch,
-            config.beta,
-            config.num_samples,
-            generator,
-            config.sigma_translation,
-            config.sigma_rotation,
-        )
+        terms = objective(model, batch, generator)
         if iwae_samples:
             terms["iwae"] = iwae_bound(
-                model, batch, iwae_samples, generator, config.sigma_translation, config.sigma_rotation
+                model,
+                batch,
+                iwae_samples,
+                generator,
+                config.sigma_translation,
+                config.sigma_rotation,
+                likelihood_joints=config.likelihood_joints,
             ).mean()
         n = model.targets(batch).shape[:-3].numel()
         for k, v in terms.items():
@@ -157,6 +211,7 @@ def train(
     path = Path(run_dir) / CHECKPOINT_NAME if run_dir is not None else None
 
     model = build_model(config).to(device)
+    objective = objective_function(config, device)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
     shuffle_gen = torch.Generator().manual_seed(config.seed + 1)
@@ -231,15 +286,7 @@ def train(
             )
         for batch in batches:
             batch = batch.to(device)
-            terms = elbo_terms(
-                model,
-                batch,
-                config.beta,
-                config.num_samples,
-                noise_gen,
-                config.sigma_translation,
-                config.sigma_rotation,
-            )
+            terms = objective(model, batch, noise_gen)
             optimizer.zero_grad(set_to_none=True)
             terms["loss"].backward()
             if config.grad_clip_norm > 0:
@@ -258,7 +305,11 @@ def train(
         train_terms = {k: v / max(n_batches, 1) for k, v in sums.items()}
         if has_validation:
             val_terms = evaluate_objective(
-                model, data.validation, config, torch.Generator(device=device).manual_seed(config.seed + 3)
+                model,
+                data.validation,
+                config,
+                torch.Generator(device=device).manual_seed(config.seed + 3),
+                objective=objective,
             )
         else:  # no validation windows: select on the training loss
             val_terms = dict(train_terms)
@@ -312,7 +363,11 @@ def train(
     if not best_metrics:  # max_epochs = 0: the initial weights
         best_metrics = (
             evaluate_objective(
-                model, data.validation, config, torch.Generator(device=device).manual_seed(config.seed + 3)
+                model,
+                data.validation,
+                config,
+                torch.Generator(device=device).manual_seed(config.seed + 3),
+                objective=objective,
             )
             if has_validation
             else {}
