@@ -152,9 +152,10 @@ def test_training_reduces_the_loss_and_writes_a_complete_checkpoint(tmp_path, ca
     assert meta["metrics"]["loss"] == min(losses)
 
 
-def test_resumed_run_equals_uninterrupted_run(tmp_path):
+@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+def test_resumed_run_equals_uninterrupted_run(tmp_path, schedule):
     data = tiny_training_data()
-    config = tiny(2, max_epochs=2)
+    config = tiny(2, max_epochs=2, lr_schedule=schedule)
     full = train(config, data, tmp_path / "full")
 
     def interrupt(epoch, entry):
@@ -173,6 +174,18 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path):
     a = torch.load(tmp_path / "full" / CHECKPOINT_NAME, weights_only=True)["resume"]["model_state"]
     b = torch.load(tmp_path / "cut" / CHECKPOINT_NAME, weights_only=True)["resume"]["model_state"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_cosine_schedule_decays_the_learning_rate_per_epoch():
+    config = tiny(1, max_epochs=4, lr=1e-3, lr_schedule="cosine")
+    assert [config.learning_rate(e) for e in range(4)] == pytest.approx(
+        [1e-3, 8.536e-4, 5e-4, 1.464e-4], rel=1e-3
+    )
+    assert tiny(1, lr=1e-3).learning_rate(3) == 1e-3
+    history = train(config, tiny_training_data()).history
+    assert [h["lr"] for h in history] == pytest.approx([config.learning_rate(e) for e in range(4)])
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        tiny(1, lr_schedule="step")
 
 
 def test_same_seed_same_result_without_run_dir():

@@ -49,11 +49,12 @@ _SOURCES = ("synthetic", "real")
 _DEVICES_PREFIX = ("auto", "cpu", "cuda", "mps")
 _LIKELIHOODS = ("full_body", "head_and_hands")
 _OBJECTIVES = ("elbo", "posterior_matching", "matched_variance")
+_LR_SCHEDULES = ("constant", "cosine")
 
 # fields that change where/how a run executes, not what it computes
 RUNTIME_FIELDS = ("device",)
 
-ADDED_FIELDS = {"likelihood": "full_body", "objective": "elbo"}
+ADDED_FIELDS = {"likelihood": "full_body", "objective": "elbo", "lr_schedule": "constant"}
 """Fields added after the first release, with their defaults: :meth:`RunConfig.identity_hash` includes one only
 when it differs from its default, so every run configured before it existed keeps its identity (its cache
 entries and finished sweep runs stay valid)."""
@@ -82,6 +83,8 @@ class RunConfig:
 
     Optimisation: ``lr``, ``batch_size``, ``max_epochs``, ``patience`` (epochs without a better validation
     loss before stopping; 0 disables early stopping), ``weight_decay``, ``grad_clip_norm`` (0 = off),
+    ``lr_schedule``: ``"constant"`` or ``"cosine"`` (epoch e of E trains at
+    ``lr (1 + cos(pi e / E)) / 2``, from ``lr`` down towards 0 at ``max_epochs``; :func:`learning_rate`),
     ``seed``.
 
     Data: ``data_source`` ("synthetic" or "real"), ``data_minutes`` and ``data_seed`` (synthetic),
@@ -114,6 +117,7 @@ class RunConfig:
     patience: int = 10
     weight_decay: float = 0.0
     grad_clip_norm: float = 0.0
+    lr_schedule: str = "constant"
     seed: int = 0
     data_source: str = "synthetic"
     data_minutes: float = 30.0
@@ -179,6 +183,8 @@ class RunConfig:
                 "only settings 3 and 4 (frozen decoder) can drop joints from the likelihood: "
                 "a trained decoder would never learn the joints left out",
             )
+        if self.lr_schedule not in _LR_SCHEDULES:
+            raise bad("lr_schedule", f"must be one of {_LR_SCHEDULES}")
         if self.objective not in _OBJECTIVES:
             raise bad("objective", f"must be one of {_OBJECTIVES}")
         if self.objective != "elbo" and not self.has_frozen_decoder:
@@ -267,6 +273,12 @@ class RunConfig:
     def replace(self, **changes: Any) -> RunConfig:
         """``dataclasses.replace`` with validation."""
         return self.with_overrides(changes, origin="RunConfig.replace")
+
+    def learning_rate(self, epoch: int) -> float:
+        """The learning rate of (0-based) ``epoch`` under ``lr_schedule``: stateless, so a resumed run agrees."""
+        if self.lr_schedule == "constant" or self.max_epochs == 0:
+            return self.lr
+        return self.lr * 0.5 * (1.0 + math.cos(math.pi * epoch / self.max_epochs))
 
     def identity_hash(self) -> str:
         """SHA-256 of the fields that define what is computed (all but :data:`RUNTIME_FIELDS`)."""

@@ -270,6 +270,8 @@ def train(
     epoch = start_epoch
     for epoch in epochs:
         t0 = time.perf_counter()
+        for group in optimizer.param_groups:
+            group["lr"] = config.learning_rate(epoch)
         model.train()
         sums = {k: 0.0 for k in SCALAR_TERMS}
         n_batches = 0
@@ -317,6 +319,7 @@ def train(
             "epoch": epoch + 1,
             **_scalars(train_terms, "train_"),
             **_scalars(val_terms, "val_"),
+            "lr": config.learning_rate(epoch),
             "seconds": time.perf_counter() - t0,
         }
         history.append(entry)
