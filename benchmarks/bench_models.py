@@ -149,6 +149,25 @@ def weight_megabytes(model: torch.nn.Module) -> float:
     return sum(p.numel() * p.element_size() for p in model.parameters()) / 1e6
 
 
+def weight_traffic(repeats: int) -> list[tuple[float, float]]:
+    """Why batch-1 latency depends on model size: microseconds per [1, 256] x [256, 256] product when the
+    products cycle through 0.25 to 8 MB of distinct float32 weight matrices (one thread). Once the set
+    exceeds a core's L2 cache, every product streams its 256 KB from further away."""
+    torch.set_num_threads(1)
+    x = torch.randn(1, 256)
+    out = []
+    for count in (1, 4, 8, 16, 32):
+        weights = [torch.randn(256, 256) for _ in range(count)]
+        times = []
+        for _ in range(max(repeats // count, 20)):
+            t0 = time.perf_counter_ns()
+            for w in weights:
+                torch.mm(x, w)
+            times.append((time.perf_counter_ns() - t0) / 1e3 / count)
+        out.append((count * 256 * 256 * 4 / 1e6, statistics.median(times[5:])))
+    return out
+
+
 def bench_streaming(repeats: int, rounds: int) -> dict[str, list[tuple[float, float, float]]]:
     """Per candidate, one (median, p99, CPU median) per round; candidates interleaved frame by frame.
 
@@ -245,6 +264,9 @@ def main() -> None:
                 f"  speed-up {base / min(medians):5.2f}x"
             )
         print(f"  target: median <= 200 us; load average now {os.getloadavg()[0]:.1f}")
+        print("  weight traffic: [1, 256] x [256, 256] products cycling through N distinct weight matrices")
+        for megabytes, us in weight_traffic(repeats):
+            print(f"    working set {megabytes:5.2f} MB: {us:5.1f} us per product")
 
 
 if __name__ == "__main__":
