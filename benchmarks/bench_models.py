@@ -20,9 +20,11 @@
    ``torch.jit.trace`` + ``freeze``); (d) as (c) for a live stream in world coordinates
    (``canonicalize="headset"``: each step expresses the 16 frames in the newest head pose's frame, inside
    the trace). (a) and (b) on the paper-sized model only.
-   Repeated in ``--rounds`` rounds (the candidates interleaved frame by frame); each round reports the
-   wall-clock median and p99 and the median *thread CPU time* (``time.thread_time_ns``), which leaves out
-   the time the thread waits for a core on a shared machine but not cache contention.
+   Two ways, repeated in ``--rounds`` rounds: *alone* (each candidate runs its steps back to back, as a
+   dedicated inference thread would, caches warm) and *interleaved* (the candidates take turns frame by
+   frame, so each finds its weights evicted by the others', as after other work on the core). Each round
+   reports the wall-clock median and p99 and the median *thread CPU time* (``time.thread_time_ns``), which
+   leaves out the time the thread waits for a core on a shared machine but not cache contention.
 """
 
 from __future__ import annotations
@@ -168,8 +170,8 @@ def weight_traffic(repeats: int) -> list[tuple[float, float]]:
     return out
 
 
-def bench_streaming(repeats: int, rounds: int) -> dict[str, list[tuple[float, float, float]]]:
-    """Per candidate, one (median, p99, CPU median) per round; candidates interleaved frame by frame.
+def bench_streaming(repeats: int, rounds: int) -> dict[str, dict[str, list[tuple[float, float, float]]]]:
+    """Per mode ("alone", "interleaved") and candidate, one (median, p99, CPU median) per round.
 
     Candidates: for the paper-sized model 4, (a) naive, (b) eager StreamingPredictor, (c) jit, (d) jit
     with canonicalize="headset"; for the streaming-sized model 4 (configs/streaming/model4.toml), (c) and
@@ -206,20 +208,34 @@ def bench_streaming(repeats: int, rounds: int) -> dict[str, list[tuple[float, fl
     for fn in candidates.values():
         for f in frames:
             fn(f)  # warm-up
-    results: dict[str, list[tuple[float, float, float]]] = {name: [] for name in candidates}
+    results: dict[str, dict[str, list[tuple[float, float, float]]]] = {
+        mode: {name: [] for name in candidates} for mode in ("alone", "interleaved")
+    }
     for _ in range(rounds):
-        wall: dict[str, list[float]] = {name: [] for name in candidates}
-        cpu: dict[str, list[float]] = {name: [] for name in candidates}
+        # alone: each candidate runs `repeats` steps back to back (a dedicated inference thread, warm caches)
+        for name, fn in candidates.items():
+            wall, cpu = [], []
+            for i in range(repeats):
+                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+                fn(frames[i % len(frames)])
+                c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+                wall.append((t1 - t0) / 1e3)
+                cpu.append((c1 - c0) / 1e3)
+            results["alone"][name].append(summary(wall, cpu))
+        # interleaved frame by frame: the other candidates' weights evict this one's from the caches, as
+        # other work on the core would between two frames of a real application
+        walls: dict[str, list[float]] = {name: [] for name in candidates}
+        cpus: dict[str, list[float]] = {name: [] for name in candidates}
         for i in range(repeats):
             x = frames[i % len(frames)]
             for name, fn in candidates.items():
                 t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
                 fn(x)
                 c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
-                wall[name].append((t1 - t0) / 1e3)
-                cpu[name].append((c1 - c0) / 1e3)
+                walls[name].append((t1 - t0) / 1e3)
+                cpus[name].append((c1 - c0) / 1e3)
         for name in candidates:
-            results[name].append(summary(wall[name], cpu[name]))
+            results["interleaved"][name].append(summary(walls[name], cpus[name]))
     return results
 
 
@@ -255,14 +271,16 @@ def main() -> None:
             " speed-up against the naive way"
         )
         results = bench_streaming(repeats, args.rounds)
-        base = min(r[0] for r in next(iter(results.values())))
-        for name, rows in results.items():
-            medians = [r[0] for r in rows]
-            print(
-                f"  {name:<100} median best {min(medians):6.0f} (rounds {min(medians):.0f}-{max(medians):.0f})"
-                f"  p99 best {min(r[1] for r in rows):6.0f}  CPU-time median best {min(r[2] for r in rows):5.0f}"
-                f"  speed-up {base / min(medians):5.2f}x"
-            )
+        for mode, table in results.items():
+            print(f"  {mode}:")
+            base = min(r[0] for r in next(iter(table.values())))
+            for name, rows in table.items():
+                medians = [r[0] for r in rows]
+                print(
+                    f"    {name:<100} median best {min(medians):6.0f} (rounds {min(medians):.0f}-{max(medians):.0f})"
+                    f"  p99 best {min(r[1] for r in rows):6.0f}  CPU-time median best {min(r[2] for r in rows):5.0f}"
+                    f"  speed-up {base / min(medians):5.2f}x"
+                )
         print(f"  target: median <= 200 us; load average now {os.getloadavg()[0]:.1f}")
         print("  weight traffic: [1, 256] x [256, 256] products cycling through N distinct weight matrices")
         for megabytes, us in weight_traffic(repeats):

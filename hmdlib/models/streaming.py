@@ -29,17 +29,18 @@ class StreamingPredictor:
     """Frame-by-frame inference for a live headset stream (batch 1), with a cached history.
 
     Each :meth:`step` takes the newest head and hands poses and returns the body for that frame from the
-    posterior mean. Sequence models keep the per-frame embeddings (the encoder's shared per-frame linear
-    layer, 128 numbers) of the last T frames in a ring buffer, so a step costs one per-frame linear, the
-    convolution stack and the decoder; the first frame fills the whole buffer (the padding of
-    :func:`hmdlib.models.predict`). Steps run under ``torch.inference_mode``. Latency is per-operator bound
+    posterior mean. Sequence models keep the last T frames in a ring buffer (the eager path keeps their
+    per-frame embeddings, the encoder's shared per-frame linear layer, so a step embeds one frame; the jit
+    path keeps the poses and embeds the window inside the trace); the first frame fills the whole buffer
+    (the padding of :func:`hmdlib.models.predict`). Steps run under ``torch.inference_mode``. Latency is per-operator bound
     at batch 1: use one thread (``torch.set_num_threads(1)``; the caller's choice, never set here).
 
     model: an :class:`HmdVAE` of setting 1..4 (head and hands input), on the CPU or a GPU. The eager path
     (``jit=False``) reads the model's live weights at every step.
-    jit: pack the history -> pose function (encoder mean, decoder, forward kinematics) into about 80
-    operators on pre-transposed weights and compile it with ``torch.jit.trace`` + ``torch.jit.freeze`` at
-    construction (a second or two, never at import): about 2x faster than eager at batch 1 on a CPU
+    jit: pack the window -> pose function (features, embedding, encoder mean, decoder, forward
+    kinematics, and the canonicalisation with ``canonicalize="headset"``) into about 100 operators on
+    pre-transposed weights and compile it with ``torch.jit.trace`` + ``torch.jit.freeze`` at construction
+    (a second or two, never at import): about 2x faster than eager at batch 1 on a CPU
     (benchmarks/bench_models.py, docs/models.md). The compiled function is specialised to batch 1 and
     **snapshots the weights**: build a new predictor after further training.
     canonicalize: ``None`` (default) feeds the poses as given: they must already be in the model's frame,
@@ -64,11 +65,12 @@ class StreamingPredictor:
             None  # [2T, 3, 4, 4] raw poses, same ring layout (canonicalize="headset")
         )
         self.model = model.eval()
-        self._core = _trace(_PackedCore(model), model) if jit else _StreamingCore(model)
-        self._headset_core = None  # jit + "headset": canonicalisation, embedding and core in one trace
-        if jit and canonicalize == "headset":
-            self._headset_core = _trace(_HeadsetCore(model, _PackedCore(model)), model, poses=True)
-        self._ring: Tensor | None = None  # [1, 2T, E]: frame c at c % T and c % T + T
+        self.jit = jit
+        if jit:  # one trace: pose window -> (canonicalisation) -> features -> embedding -> packed core
+            self._core = _trace(_PoseWindowCore(model, _PackedCore(model), canonicalize == "headset"), model)
+        else:
+            self._core = _StreamingCore(model)
+        self._ring: Tensor | None = None  # [1, 2T, E or 36]: frame c at c % T and c % T + T
         self._count = 0
 
     def reset(self) -> None:
@@ -80,6 +82,17 @@ class StreamingPredictor:
     @torch.inference_mode()
     def step(self, head_and_hands: Tensor) -> Tensor:
         """head_and_hands: [3, 4, 4] poses (head, left wrist, right wrist) or [36] features -> [22, 4, 4]"""
+        if self.canonicalize is not None and head_and_hands.shape != (3, 4, 4):
+            raise ValueError(
+                f"StreamingPredictor(canonicalize='headset'): step takes [3, 4, 4] poses, got {tuple(head_and_hands.shape)}"
+            )
+        if self.jit:
+            poses = head_and_hands
+            if poses.shape[-2:] != (4, 4):
+                poses = se3.from_features(poses.reshape(3, 12))
+            if not self.model.is_sequence_model:
+                return self._core(poses[None])
+            return self._core(self._push_pose(poses))
         if self.canonicalize is not None:
             return self._step_headset(head_and_hands)
         x = head_and_hands
@@ -103,18 +116,9 @@ class StreamingPredictor:
         self._ring[:, p + T] = e
         return self._core(self._ring[:, p + 1 : p + 1 + T])
 
-    def _step_headset(self, poses: Tensor) -> Tensor:
-        if poses.shape != (3, 4, 4):
-            raise ValueError(
-                f"StreamingPredictor(canonicalize='headset'): step takes [3, 4, 4] poses, got {tuple(poses.shape)}"
-            )
-        model = self.model
-        if not model.is_sequence_model:
-            if self._headset_core is not None:
-                return self._headset_core(poses[None])
-            C = canonical_transform_from_reference(poses[0])
-            return se3.inverse(C) @ self._core(se3.to_features(C @ poses).reshape(1, 36))
-        T = model.encoder.history
+    def _push_pose(self, poses: Tensor) -> Tensor:
+        """Append [3, 4, 4] to the pose ring; the last T frames [T, 3, 4, 4], oldest first."""
+        T = self.model.encoder.history
         if self._poses is None:
             self._poses = poses[None].expand(2 * T, 3, 4, 4).clone()
             self._count = 0
@@ -123,11 +127,15 @@ class StreamingPredictor:
         p = self._count % T
         self._poses[p] = poses
         self._poses[p + T] = poses
-        window = self._poses[p + 1 : p + 1 + T]  # [T, 3, 4, 4], oldest first
-        if self._headset_core is not None:
-            return self._headset_core(window)
+        return self._poses[p + 1 : p + 1 + T]
+
+    def _step_headset(self, poses: Tensor) -> Tensor:
         C = canonical_transform_from_reference(poses[0])
-        history = C @ window  # in the frame of the newest head pose
+        model = self.model
+        if not model.is_sequence_model:
+            return se3.inverse(C) @ self._core(se3.to_features(C @ poses).reshape(1, 36))
+        T = model.encoder.history
+        history = C @ self._push_pose(poses)  # in the frame of the newest head pose
         e = model.encoder.embed_frames(se3.to_features(history).reshape(T, 36))  # [T, E]
         return se3.inverse(C) @ self._core(e[None])
 
@@ -328,40 +336,39 @@ class _PackedCore(torch.nn.Module):
         return self.decoder(self.encoder(x))
 
 
-class _HeadsetCore(torch.nn.Module):
-    """World-frame poses of the last T frames [T, 3, 4, 4] (T = 1 for per-frame models) -> world body [22, 4, 4].
+class _PoseWindowCore(torch.nn.Module):
+    """Poses of the last T frames [T, 3, 4, 4] (T = 1 for per-frame models) -> body [22, 4, 4], all traced.
 
-    As ``StreamingPredictor._step_headset`` without the jit: the canonical frame C of the newest head pose,
-    the T frames' features in it, the encoder's per-frame embedding (sequence models), the packed core,
-    and the body mapped back by C^-1, all in one trace.
+    With ``canonicalize``: the canonical frame C of the newest head pose, the frames' features in it, and
+    the body mapped back by C^-1 (world coordinates in and out), as ``StreamingPredictor._step_headset``.
+    Then the features, the encoder's per-frame embedding (sequence models) and the packed core.
     """
 
-    def __init__(self, model: HmdVAE, core: _PackedCore):
+    def __init__(self, model: HmdVAE, core: _PackedCore, canonicalize: bool):
         super().__init__()
         self.core = core
+        self.canonicalize = canonicalize
         self.sequence = model.is_sequence_model
         if self.sequence:
             _buffers(self, zip(("w_embed", "b_embed"), _affine(model.encoder.embed), strict=True))
 
     def forward(self, window: Tensor) -> Tensor:
-        C = canonical_transform_from_reference(window[-1, 0])
-        local = C @ window
-        x = torch.cat([local[..., :3, 3], local[..., :3, :3].flatten(-2)], -1).reshape(window.shape[0], 36)
+        if self.canonicalize:
+            C = canonical_transform_from_reference(window[-1, 0])
+            window = C @ window
+        x = torch.cat([window[..., :3, 3], window[..., :3, :3].flatten(-2)], -1).reshape(window.shape[0], 36)
         body = self.core(torch.addmm(self.b_embed, x, self.w_embed)[None] if self.sequence else x)
+        if not self.canonicalize:
+            return body
         R, t = C[:3, :3], C[:3, 3]
         inverse = torch.cat([torch.cat([R.t(), -(R.t() @ t)[:, None]], 1), C[3:]], 0)  # C^-1 of a rigid C
         return inverse @ body
 
 
-def _trace(core: torch.nn.Module, model: HmdVAE, poses: bool = False):
+def _trace(core: _PoseWindowCore, model: HmdVAE):
     device = next(model.parameters()).device
-    if poses:  # a window of world-frame head and hands poses
-        frames = model.encoder.history if model.is_sequence_model else 1
-        example = torch.eye(4, device=device).expand(frames, 3, 4, 4).contiguous()
-    elif model.is_sequence_model:
-        example = torch.zeros(1, model.encoder.history, model.encoder.embed_dim, device=device)
-    else:
-        example = torch.zeros(1, 36, device=device)
+    frames = model.encoder.history if model.is_sequence_model else 1
+    example = torch.eye(4, device=device).expand(frames, 3, 4, 4).contiguous()  # a window of poses
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks become constants: intended
         # torch.jit is deprecated in favour of torch.compile, which measured slower here at batch 1
