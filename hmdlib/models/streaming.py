@@ -351,18 +351,43 @@ class _PoseWindowCore(torch.nn.Module):
         self.sequence = model.is_sequence_model
         if self.sequence:
             _buffers(self, zip(("w_embed", "b_embed"), _affine(model.encoder.embed), strict=True))
+        dtype = next(model.parameters()).dtype
+        # R_y(-psi) = cos(psi) A + sin(psi) B + E as 4x4 (E holds the fixed y axis and the homogeneous 1)
+        yaw_basis = torch.zeros(2, 4, 4, dtype=dtype)
+        yaw_basis[0, 0, 2], yaw_basis[0, 2, 0] = -1.0, 1.0  # sin(psi) part
+        yaw_basis[1, 0, 0], yaw_basis[1, 2, 2] = 1.0, 1.0  # cos(psi) part
+        fixed = torch.zeros(4, 4, dtype=dtype)
+        fixed[1, 1], fixed[3, 3] = 1.0, 1.0
+        _buffers(
+            self,
+            {
+                "yaw_basis": yaw_basis,
+                "fixed": fixed,
+                "ground": torch.tensor([1.0, 0.0, 1.0, 0.0], dtype=dtype),  # keep_height: o_y := 0
+                "last_column": torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype),
+            }.items(),
+        )
+
+    def _canonical_frame(self, head: Tensor) -> tuple[Tensor, Tensor]:
+        """``canonical_transform_from_reference(head)`` and its inverse, in about 15 operators.
+
+        ``psi = atan2(f_x, f_z)`` of the head's +Z axis on the ground (+Y when +Z is vertical), so
+        ``(sin psi, cos psi) = f / |f|`` without trigonometry; ``C = R_y(-psi) T(-o)``, ``C^-1 = T(o) R_y(psi)``.
+        """
+        forward, up = head[[0, 2], 2], head[[0, 2], 1]
+        f = torch.where(forward.norm() < 1e-3, up, forward)
+        sin_cos = f / f.norm()
+        rotation = torch.tensordot(sin_cos, self.yaw_basis, 1) + self.fixed  # [4, 4], R_y(-psi)
+        shift = (head[:, 3] * self.ground)[:, None] * self.last_column  # the column o (o_y = 0) in a 4x4
+        return rotation - rotation @ shift, rotation.t() + shift
 
     def forward(self, window: Tensor) -> Tensor:
         if self.canonicalize:
-            C = canonical_transform_from_reference(window[-1, 0])
+            C, C_inv = self._canonical_frame(window[-1, 0])
             window = C @ window
         x = torch.cat([window[..., :3, 3], window[..., :3, :3].flatten(-2)], -1).reshape(window.shape[0], 36)
         body = self.core(torch.addmm(self.b_embed, x, self.w_embed)[None] if self.sequence else x)
-        if not self.canonicalize:
-            return body
-        R, t = C[:3, :3], C[:3, 3]
-        inverse = torch.cat([torch.cat([R.t(), -(R.t() @ t)[:, None]], 1), C[3:]], 0)  # C^-1 of a rigid C
-        return inverse @ body
+        return C_inv @ body if self.canonicalize else body
 
 
 def _trace(core: _PoseWindowCore, model: HmdVAE):

@@ -230,3 +230,22 @@ def test_headset_streaming_matches_predict_and_is_equivariant_to_the_world_frame
     torch.testing.assert_close(moved, G @ got, atol=1e-4, rtol=1e-4)
     with pytest.raises(ValueError, match="canonicalize"):
         StreamingPredictor(model, canonicalize="pelvis")
+
+
+def test_traced_canonical_frame_equals_the_preprocessing_one():
+    """The streaming trace's trigonometry-free C (and C^-1) against canonical_transform_from_reference,
+    for random head poses and for a head looking straight down (+Z vertical: the +Y fallback)."""
+    from hmdlib.data.preprocess import canonical_transform_from_reference
+    from hmdlib.geometry import so3
+    from hmdlib.models.streaming import _PackedCore, _PoseWindowCore
+
+    model = build_model(tiny_config(2))
+    core = _PoseWindowCore(model, _PackedCore(model), canonicalize=True)
+    g = torch.Generator().manual_seed(0)
+    rotations = [so3.exp(torch.randn(3, generator=g)) for _ in range(20)]
+    rotations.append(so3.exp(torch.tensor([torch.pi / 2, 0.0, 0.0])))  # +Z points down
+    for R in rotations:
+        head = se3.from_rotation_translation(R, torch.randn(3, generator=g))
+        C, C_inv = core._canonical_frame(head)
+        torch.testing.assert_close(C, canonical_transform_from_reference(head), atol=1e-6, rtol=0)
+        torch.testing.assert_close(C_inv @ C, torch.eye(4), atol=1e-6, rtol=0)
