@@ -351,20 +351,21 @@ class _PoseWindowCore(torch.nn.Module):
         self.sequence = model.is_sequence_model
         if self.sequence:
             _buffers(self, zip(("w_embed", "b_embed"), _affine(model.encoder.embed), strict=True))
-        dtype = next(model.parameters()).dtype
+        first = next(model.parameters())
+        dtype, device = first.dtype, first.device
         # R_y(-psi) = cos(psi) A + sin(psi) B + E as 4x4 (E holds the fixed y axis and the homogeneous 1)
-        yaw_basis = torch.zeros(2, 4, 4, dtype=dtype)
+        yaw_basis = torch.zeros(2, 4, 4, dtype=dtype, device=device)
         yaw_basis[0, 0, 2], yaw_basis[0, 2, 0] = -1.0, 1.0  # sin(psi) part
         yaw_basis[1, 0, 0], yaw_basis[1, 2, 2] = 1.0, 1.0  # cos(psi) part
-        fixed = torch.zeros(4, 4, dtype=dtype)
+        fixed = torch.zeros(4, 4, dtype=dtype, device=device)
         fixed[1, 1], fixed[3, 3] = 1.0, 1.0
         _buffers(
             self,
             {
                 "yaw_basis": yaw_basis,
                 "fixed": fixed,
-                "ground": torch.tensor([1.0, 0.0, 1.0, 0.0], dtype=dtype),  # keep_height: o_y := 0
-                "last_column": torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype),
+                "ground": torch.tensor([1.0, 0.0, 1.0, 0.0], dtype=dtype, device=device),  # o_y := 0
+                "last_column": torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=device),
             }.items(),
         )
 
