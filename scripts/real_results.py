@@ -21,9 +21,9 @@ Choices made here (and why; flagged where they work around the library):
 * **Per-frame models (0, 1, 3) train on single frames** canonicalised at themselves (windows of length 1,
   every ``--frame-stride``-th training frame): the 16-frame windows overlap 4x (stride 4), so a plain epoch
   costs 4 x 16 = 64 times the examples of a sequence-model epoch for the same unique frames.
-* **Baselines** use hmdlib.evaluation as it is for the headset frame (canonicalised at the head of frame t);
-  for the pelvis frame a small subclass canonicalises at the pelvis of frame t instead, so every method of a
-  table sees its inputs in the same frame. [workaround: overrides the protected ``Baseline._frame_inputs``]
+* **Baselines** are hmdlib.evaluation's, canonicalised per frame t in the table's frame (``frame="headset"``:
+  the head of t; ``frame="pelvis"``: the pelvis of t), so every method of a table sees its inputs in the same
+  frame.
 """
 
 from __future__ import annotations
@@ -218,21 +218,6 @@ def predict_per_frame(
     return torch.cat(out, 1 if num_samples else 0)
 
 
-def pelvis_frame_baseline(cls):
-    """``cls`` with inputs canonicalised at the pelvis of frame t (the paper's frame) instead of the head."""
-    from hmdlib.evaluation.baselines import history_indices as hi
-
-    class PelvisFrame(cls):
-        def _frame_inputs(self, poses, frames):  # [workaround] overrides a protected hook of Baseline
-            idx = hi(poses.shape[1], self.history, poses.device)[frames]
-            hh = poses[:, :, list(HEAD_AND_HANDS)][:, idx]
-            C = canonical_transforms(poses[:, frames], "pelvis", True)
-            return se3.to_features(C[:, :, None, None] @ hh).flatten(-3), C
-
-    PelvisFrame.__name__ = f"PelvisFrame{cls.__name__}"
-    return PelvisFrame
-
-
 # ---- metrics ------------------------------------------------------------------------------------------------
 def test_targets(windows: MotionWindows) -> torch.Tensor:
     return torch.cat([b.global_poses for b in windows.iterate(256, shuffle=False)])
@@ -392,17 +377,13 @@ def cmd_run(args) -> None:
         )
 
     from hmdlib.evaluation import build_baseline
-    from hmdlib.evaluation.baselines import BASELINES
 
     for key in args.baselines:
         kind, kwargs = BASELINE_SPECS[key]
         t0 = time.perf_counter()
         if kind == "mlp":
             kwargs = {**kwargs, "max_epochs": args.mlp_epochs}
-        if frame == "pelvis":
-            baseline = pelvis_frame_baseline(BASELINES[kind])(**kwargs)
-        else:
-            baseline = build_baseline(kind, **kwargs)
+        baseline = build_baseline(kind, frame=frame, **kwargs)
         log(f"fitting baseline {key} ({baseline})")
         baseline.fit(data.train, data.validation)
         fit_seconds = time.perf_counter() - t0

@@ -148,6 +148,32 @@ def test_prediction_uses_only_head_and_hands(data):
     assert torch.equal(out[:, :40], ref[:, :40])
 
 
+def test_pelvis_frame_canonicalises_at_the_pelvis_of_each_frame(data):
+    """frame="pelvis": inputs relative to the true pelvis of frame t (the paper's frame), so the
+    prediction moves with the pelvis, not with the head; it stays in the window's frame."""
+    from hmdlib.data.preprocess import canonical_transforms
+
+    train, _, test = data
+    base = NearestNeighbourBaseline(k=2, frame="pelvis").fit(train)
+    batch = test.batch(torch.tensor([0, 1]))
+    frames = torch.arange(batch.global_poses.shape[1])
+    _, C = base._frame_inputs(batch.global_poses, frames)
+    torch.testing.assert_close(C, canonical_transforms(batch.global_poses, "pelvis", True))
+    out = base.predict_batch(batch)
+    assert out.shape == batch.global_poses.shape
+    assert not torch.allclose(out, NearestNeighbourBaseline(k=2).fit(train).predict_batch(batch))
+    # a rigid motion of the whole window (yaw and shift) moves the prediction with it (k-NN can swap a
+    # neighbour on a near-tie after the rounding of the transform: compare the share of matching entries)
+    G = se3.from_rotation_translation(
+        torch.tensor([[0.6, 0.0, 0.8], [0.0, 1.0, 0.0], [-0.8, 0.0, 0.6]]), torch.tensor([1.0, 0.0, -2.0])
+    )
+    batch.global_poses = G @ batch.global_poses
+    close = torch.isclose(base.predict_batch(batch), G @ out, atol=1e-4, rtol=1e-4)
+    assert close.double().mean() > 0.99
+    with pytest.raises(ConfigError, match="frame"):
+        MeanPoseBaseline(frame="world")
+
+
 def test_training_frames_are_deduplicated(data):
     train, _, _ = data
     base = NearestNeighbourBaseline(k=1).fit(train)

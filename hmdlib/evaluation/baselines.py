@@ -16,6 +16,8 @@ horizontal translation that puts the head above the origin (heights kept, as in
 output is in the window's frame, like the targets. This makes a baseline independent of where frame t lies in
 the window (in a 64-frame test window the body walks metres away from the origin of the window frame, further
 than in any 16-frame training window). ``canonicalize="window"`` uses the window's frame as it is.
+``frame="pelvis"`` canonicalises at the true pelvis of frame t instead of the head (the paper's frame, as the
+models trained with ``frame="pelvis"`` see their inputs; information a headset does not have).
 
 The predicted body is decoded by forward kinematics (:func:`hmdlib.skeleton.forward_kinematics`) from 22 local
 rotations and a root position, so every prediction is a valid skeleton with the mean SMPL bone lengths.
@@ -30,7 +32,7 @@ from collections.abc import Iterator
 import torch
 from torch import nn
 
-from hmdlib.data.preprocess import heading_angle, yaw_rotation
+from hmdlib.data.preprocess import canonical_transforms, heading_angle, yaw_rotation
 from hmdlib.errors import ConfigError, MotionDataError
 from hmdlib.geometry import se3, se3_left_invariant_squared_distance, so3
 from hmdlib.skeleton import (
@@ -126,13 +128,17 @@ class Baseline:
         max_train_samples: int | None = 200_000,
         seed: int = 0,
         skeleton: Skeleton | None = None,
+        frame: str = "headset",
     ):
         if not (isinstance(history, int) and history >= 1):
             raise ConfigError(f"history: must be a positive integer, got {history!r}")
         if canonicalize not in ("frame", "window"):
             raise ConfigError(f"canonicalize: must be 'frame' or 'window', got {canonicalize!r}")
+        if frame not in ("headset", "pelvis"):
+            raise ConfigError(f"frame: must be 'headset' or 'pelvis', got {frame!r}")
         self.history = history
         self.canonicalize = canonicalize
+        self.frame = frame
         self.max_train_samples = max_train_samples
         self.seed = seed
         self.skeleton = skeleton or Skeleton.smpl_mean()
@@ -149,8 +155,10 @@ class Baseline:
         """
         idx = history_indices(poses.shape[1], self.history, poses.device)[frames]  # [n, h]
         hh = poses[:, :, list(HEAD_AND_HANDS)][:, idx]  # [B, n, h, 3, 4, 4]
-        if self.canonicalize == "frame":
+        if self.canonicalize == "frame" and self.frame == "headset":
             C = headset_frame_transforms(poses[:, frames, HEAD])  # [B, n, 4, 4]
+        elif self.canonicalize == "frame":  # the paper's frame: the true pelvis of frame t
+            C = canonical_transforms(poses[:, frames], "pelvis", True)
         else:
             C = se3.identity(poses.shape[:1] + frames.shape, dtype=poses.dtype, device=poses.device)
         hh = C[:, :, None, None] @ hh
