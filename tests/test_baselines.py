@@ -172,6 +172,9 @@ def test_pelvis_frame_canonicalises_at_the_pelvis_of_each_frame(data):
     assert close.double().mean() > 0.99
     with pytest.raises(ConfigError, match="frame"):
         MeanPoseBaseline(frame="world")
+    with pytest.raises(ConfigError, match="canonicalize='frame'"):
+        NearestNeighbourBaseline(frame="pelvis", canonicalize="window")
+    assert "frame='pelvis'" in repr(base)
 
 
 def test_training_frames_are_deduplicated(data):

@@ -114,6 +114,12 @@ def test_added_fields_keep_earlier_identities_and_validate():
             tiny(setting, likelihood="head_and_hands")
     with pytest.raises(ConfigError, match="likelihood"):
         tiny(4, likelihood="legs")
+    # posterior matching ignores the ELBO's fields: they neither validate against it nor split its identity
+    matching = tiny(4, objective="posterior_matching")
+    assert matching.replace(beta=5.0, num_samples=3).identity_hash() == matching.identity_hash()
+    assert matching.replace(lr=1e-4).identity_hash() != matching.identity_hash()
+    with pytest.raises(ConfigError, match="likelihood.*does not use it"):
+        matching.replace(likelihood="head_and_hands")
 
 
 def test_head_and_hands_likelihood_trains_the_encoder_of_model_4(tmp_path):

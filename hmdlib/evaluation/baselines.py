@@ -4,7 +4,8 @@
     baseline.predict(windows: MotionWindows) -> Tensor [N, L, 22, 4, 4]   (every frame of every window)
     baseline.predict_batch(batch: WindowBatch) -> Tensor [B, L, 22, 4, 4]
 
-Frame t is predicted from the head and hands of frames ``t - history + 1 .. t`` only. Frames of a window that
+Frame t is predicted from the head and hands of frames ``t - history + 1 .. t`` only (and, with
+``frame="pelvis"``, the canonical frame of the true pelvis of frame t, as the paper's protocol gives it). Frames of a window that
 have fewer than ``history - 1`` predecessors repeat the window's first frame, as the sequence models do
 (:mod:`hmdlib.models`). Training samples are the frames with a complete history inside a training window
 (all frames for ``history = 1``, the last frame of each 16-frame window for ``history = 16``).
@@ -136,6 +137,8 @@ class Baseline:
             raise ConfigError(f"canonicalize: must be 'frame' or 'window', got {canonicalize!r}")
         if frame not in ("headset", "pelvis"):
             raise ConfigError(f"frame: must be 'headset' or 'pelvis', got {frame!r}")
+        if frame == "pelvis" and canonicalize != "frame":
+            raise ConfigError("frame='pelvis' canonicalises each frame t: it needs canonicalize='frame'")
         self.history = history
         self.canonicalize = canonicalize
         self.frame = frame
@@ -237,7 +240,10 @@ class Baseline:
         return torch.cat([self.predict_batch(b) for b in windows.iterate(batch_size, shuffle=False)])
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(history={self.history}, canonicalize={self.canonicalize!r})"
+        return (
+            f"{type(self).__name__}(history={self.history}, canonicalize={self.canonicalize!r}, "
+            f"frame={self.frame!r})"
+        )
 
     # -- to implement -----------------------------------------------------------------------------------------
     def _fit(self, samples: _Samples, validation: _Samples | None, generator: torch.Generator) -> None:

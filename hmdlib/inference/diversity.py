@@ -15,8 +15,8 @@ samples per observation and any leading batch dimensions. All functions are batc
   ``MMD_u^2 = 1/(n(n-1)) sum_{i != i'} k(x_i, x_i') + 1/(m(m-1)) sum_{j != j'} k(y_j, y_j') - 2/(n m) sum_ij k(x_i, y_j)``
   (can be slightly negative when the laws are equal).
 * :func:`spread_and_error`: is a sampler diverse *where the pose is ambiguous*? Per body part, the spread
-  of the samples beside the error of their mean (``spread / error`` is about 1 for a calibrated sampler: if
-  the truth were one more draw, its distance to the sample mean would be distributed as a sample's), and
+  of the samples beside the error of their mean (for a calibrated sampler, whose truth is one more draw,
+  ``spread / error = sqrt((S - 1) / (S + 1))``, 0.90 at S = 10), and
   the rank correlation over examples between spread and error (> 0: more spread where the error is larger).
 * :func:`permutation_test`: p-value of either statistic under the null of equal laws, by re-splitting the
   pooled sample at random: ``p = (1 + #{T_perm >= T_obs}) / (1 + P)``.

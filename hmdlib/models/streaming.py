@@ -50,7 +50,10 @@ class StreamingPredictor:
     pose (:func:`hmdlib.data.preprocess.canonical_transform_from_reference`), as in training, and returns the
     body in world coordinates; the T per-frame embeddings are recomputed each step (one [T, 36] x [36, E]
     product). Models trained in the paper's pelvis frame need the true pelvis, which a headset does not
-    have, so they cannot be streamed from world coordinates.
+    have, so they cannot be streamed from world coordinates (the model does not record its frame: this
+    is the caller's to know). The canonical frame keeps heights, as the default preprocessing
+    (``keep_height=True``). Poses must be on the model's device and of its dtype; the predictor puts the
+    model in eval mode.
     """
 
     def __init__(self, model: HmdVAE, jit: bool = False, canonicalize: str | None = None):
@@ -161,23 +164,23 @@ def _buffers(module: torch.nn.Module, items) -> None:
 
 def _affine(linear: torch.nn.Linear, rows: int | None = None) -> tuple[Tensor, Tensor]:
     """nn.Linear -> (weight [in, out] contiguous, bias [out]) for ``addmm``; ``rows``: keep the first outputs."""
-    w, b = linear.weight, linear.bias
+    w, b = linear.weight.detach(), linear.bias.detach()
     if rows is not None:
         w, b = w[:rows], b[:rows]
-    return w.t().contiguous(), b.clone()
+    return w.t().clone(memory_format=torch.contiguous_format), b.clone()  # copies: a snapshot
 
 
 def _pack_conv(weight: Tensor) -> Tensor:
     """Conv1d weight [C_out, C_in, 3] -> [3 C_in, C_out], rows tap-major (k * C_in + c)."""
     c_out, c_in, k = weight.shape
-    return weight.permute(2, 1, 0).reshape(k * c_in, c_out).contiguous()
+    return weight.detach().permute(2, 1, 0).reshape(k * c_in, c_out).clone()
 
 
 def _norm_params(norm: torch.nn.Module, shape: tuple[int, ...]) -> tuple[Tensor, Tensor, float] | None:
     """LayerNorm / GroupNorm(1) over ``shape`` -> (weight, bias, eps) broadcast to ``shape``; Identity -> None."""
     if isinstance(norm, torch.nn.Identity):
         return None
-    return norm.weight.expand(shape).contiguous(), norm.bias.expand(shape).contiguous(), norm.eps
+    return norm.weight.detach().expand(shape).clone(), norm.bias.detach().expand(shape).clone(), norm.eps
 
 
 class _PackedMLP(torch.nn.Module):
@@ -234,12 +237,12 @@ class _PackedSequenceEncoder(torch.nn.Module):
         T, E, C, d = enc.history, enc.embed_dim, enc.input.out_channels, latent_dim
         self.T, self.C = T, C
         self.act = enc.act
-        w_in = enc.input.weight[:, :, 0]  # [C, E + 1]: embedding channels, then position
+        w_in = enc.input.weight.detach()[:, :, 0]  # [C, E + 1]: embedding channels, then position
         _buffers(
             self,
             {
-                "w_in": w_in[:, :E].t().contiguous(),
-                "b_in": (enc.position.reshape(T, 1) * w_in[:, E] + enc.input.bias).contiguous(),  # [T, C]
+                "w_in": w_in[:, :E].t().clone(memory_format=torch.contiguous_format),
+                "b_in": (enc.position.reshape(T, 1) * w_in[:, E] + enc.input.bias.detach()).contiguous(),
                 "zero_row": w_in.new_zeros(1, C),
             }.items(),
         )
@@ -258,8 +261,8 @@ class _PackedSequenceEncoder(torch.nn.Module):
                 self.register_buffer(f"block{i}_{k}", v, persistent=False)
             self.blocks.append((i, norm is not None, norm[2] if norm else 0.0, block.act))
         # flatten order of [C, T] (channel-major) -> rows t * C + c of the time-major map
-        w_out = enc.output.weight[:d].reshape(d, C, T).permute(2, 1, 0).reshape(T * C, d)
-        _buffers(self, {"w_out": w_out.contiguous(), "b_out": enc.output.bias[:d].clone()}.items())
+        w_out = enc.output.weight.detach()[:d].reshape(d, C, T).permute(2, 1, 0).reshape(T * C, d)
+        _buffers(self, {"w_out": w_out.clone(), "b_out": enc.output.bias.detach()[:d].clone()}.items())
 
     def _conv(self, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
         padded = torch.cat([self.zero_row, h, self.zero_row])  # zero padding as Conv1d(padding=1)
@@ -353,6 +356,7 @@ class _PoseWindowCore(torch.nn.Module):
             _buffers(self, zip(("w_embed", "b_embed"), _affine(model.encoder.embed), strict=True))
         first = next(model.parameters())
         dtype, device = first.dtype, first.device
+        self.tiny = torch.finfo(dtype).tiny
         # R_y(-psi) = cos(psi) A + sin(psi) B + E as 4x4 (E holds the fixed y axis and the homogeneous 1)
         yaw_basis = torch.zeros(2, 4, 4, dtype=dtype, device=device)
         yaw_basis[0, 0, 2], yaw_basis[0, 2, 0] = -1.0, 1.0  # sin(psi) part
@@ -366,6 +370,7 @@ class _PoseWindowCore(torch.nn.Module):
                 "fixed": fixed,
                 "ground": torch.tensor([1.0, 0.0, 1.0, 0.0], dtype=dtype, device=device),  # o_y := 0
                 "last_column": torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=device),
+                "no_heading": torch.tensor([0.0, 1.0], dtype=dtype, device=device),  # (sin 0, cos 0)
             }.items(),
         )
 
@@ -377,7 +382,9 @@ class _PoseWindowCore(torch.nn.Module):
         """
         forward, up = head[[0, 2], 2], head[[0, 2], 1]
         f = torch.where(forward.norm() < 1e-3, up, forward)
-        sin_cos = f / f.norm()
+        n = f.norm()
+        # no heading at all (a zero rotation from lost tracking): psi = atan2(0, 0) = 0, as the reference
+        sin_cos = torch.where(n > 0, f / n.clamp_min(self.tiny), self.no_heading)
         rotation = torch.tensordot(sin_cos, self.yaw_basis, 1) + self.fixed  # [4, 4], R_y(-psi)
         shift = (head[:, 3] * self.ground)[:, None] * self.last_column  # the column o (o_y = 0) in a 4x4
         return rotation - rotation @ shift, rotation.t() + shift
@@ -392,9 +399,9 @@ class _PoseWindowCore(torch.nn.Module):
 
 
 def _trace(core: _PoseWindowCore, model: HmdVAE):
-    device = next(model.parameters()).device
+    first = next(model.parameters())
     frames = model.encoder.history if model.is_sequence_model else 1
-    example = torch.eye(4, device=device).expand(frames, 3, 4, 4).contiguous()  # a window of poses
+    example = torch.eye(4, dtype=first.dtype, device=first.device).expand(frames, 3, 4, 4).contiguous()
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks become constants: intended
         # torch.jit is deprecated in favour of torch.compile, which measured slower here at batch 1

@@ -18,7 +18,12 @@ match of the mixture of their posteriors:
 so the spread of ``q`` is model 0's own uncertainty plus the spread, in latent space, of all the bodies
 that f leaves possible: wide where the body is ambiguous given the headset, narrow where it is not. This
 is the forward ("mass-covering") KL, as for the prior network of a conditional VAE (Sohn et al. 2015),
-here with model 0's encoder as the posterior. The loss needs no decoding; ``beta`` is not used.
+here with model 0's encoder as the posterior. This loss needs no decoding; ``beta`` is not used.
+
+``mean_from="likelihood"`` (``RunConfig.objective = "matched_variance"``) keeps the mean of a likelihood fit
+instead: ``loss = KL(q_0 || N(stop_grad(mu), sigma^2)) - log p(x | G(mu))`` over all 22 joints, so ``mu``
+is a regression through the frozen decoder and ``sigma(f)^2 = E[sigma_0^2 + (mu_0(x) - mu(f))^2 | f]``, the
+expected squared latent error of that mean. This one decodes the mean at every step.
 """
 
 from __future__ import annotations
@@ -52,8 +57,10 @@ def posterior_matching_terms(
 
     model: an :class:`~hmdlib.models.HmdVAE` of setting 3 or 4; full_body_encoder: model 0's encoder
     (264 body features -> Normal), frozen; batch: a ``WindowBatch`` on the model's device.
-    Returns ``loss`` = ``matching_kl`` = mean ``KL(q_0(z | x) || q(z | f(x)))`` over the examples
-    (differentiable), and, detached, for monitoring: ``reconstruction`` (``log p(x | z)`` of one z ~ q, all
+    mean_from: ``"posterior"`` (posterior matching) or ``"likelihood"`` (matched variance; module docstring).
+    Returns ``loss`` (differentiable: ``matching_kl``, the mean ``KL(q_0(z | x) || q(z | f(x)))`` over the
+    examples, for ``"posterior"``; plus ``-log p(x | G(mu))`` with the mean held fixed in the KL for
+    ``"likelihood"``), ``matching_kl``, and, detached, for monitoring: ``reconstruction`` (``log p(x | z)`` of one z ~ q, all
     22 joints), ``kl`` (``KL(q || N(0, I))``), ``elbo``, the position and angle errors of that sample
     (mean and per joint, as :func:`elbo_terms`).
     """

@@ -54,6 +54,9 @@ _LR_SCHEDULES = ("constant", "cosine")
 # fields that change where/how a run executes, not what it computes
 RUNTIME_FIELDS = ("device",)
 
+ELBO_ONLY_FIELDS = ("beta", "num_samples", "likelihood")
+"""Fields that only Eq. (7) reads: posterior matching ignores them (and they leave its identity hash)."""
+
 ADDED_FIELDS = {"likelihood": "full_body", "objective": "elbo", "lr_schedule": "constant"}
 """Fields added after the first release, with their defaults: :meth:`RunConfig.identity_hash` includes one only
 when it differs from its default, so every run configured before it existed keeps its identity (its cache
@@ -76,10 +79,13 @@ class RunConfig:
     and 4 only (frozen decoder), ``"head_and_hands"`` (ours): the likelihood of the observed joints alone, so
     that with beta = 1 the encoder fits the posterior ``p(z | head, hands)`` of model 0's generative model
     (prior N(0, I), frozen decoder) instead of regressing the full body; docs/models.md.
-    ``objective``: ``"elbo"`` (Eq. 7, the paper's) or, for settings 3 and 4, ``"posterior_matching"``
-    (ours, :mod:`hmdlib.objective.posterior_matching`): fit the encoder to model 0's full-body posteriors
-    ``q_0(z | x)`` from ``decoder_checkpoint`` by ``KL(q_0 || q)``, so that its spread is the ambiguity of
-    the body given the headset; ``beta``, ``num_samples`` and ``likelihood`` are then not used.
+    ``objective``: ``"elbo"`` (Eq. 7, the paper's) or, for settings 3 and 4 (ours,
+    :mod:`hmdlib.objective.posterior_matching`), ``"posterior_matching"``: fit the encoder to model 0's
+    full-body posteriors ``q_0(z | x)`` from ``decoder_checkpoint`` by ``KL(q_0 || q)``, so that its spread
+    is the ambiguity of the body given the headset; or ``"matched_variance"``: the mean by
+    ``-log p(x | G(mu))`` (all 22 joints), the variance by posterior matching with the mean held fixed.
+    Both ignore ``beta``, ``num_samples`` and ``likelihood`` (:data:`ELBO_ONLY_FIELDS`), and their ``loss``
+    is not a negative ELBO: compare validation losses within one objective only.
 
     Optimisation: ``lr``, ``batch_size``, ``max_epochs``, ``patience`` (epochs without a better validation
     loss before stopping; 0 disables early stopping), ``weight_decay``, ``grad_clip_norm`` (0 = off),
@@ -187,6 +193,8 @@ class RunConfig:
             raise bad("lr_schedule", f"must be one of {_LR_SCHEDULES}")
         if self.objective not in _OBJECTIVES:
             raise bad("objective", f"must be one of {_OBJECTIVES}")
+        if self.objective != "elbo" and self.likelihood != "full_body":
+            raise bad("likelihood", f"is a field of the ELBO; objective {self.objective!r} does not use it")
         if self.objective != "elbo" and not self.has_frozen_decoder:
             raise bad(
                 "objective",
@@ -281,11 +289,15 @@ class RunConfig:
         return self.lr * 0.5 * (1.0 + math.cos(math.pi * epoch / self.max_epochs))
 
     def identity_hash(self) -> str:
-        """SHA-256 of the fields that define what is computed (all but :data:`RUNTIME_FIELDS`)."""
+        """SHA-256 of the fields that define what is computed (all but :data:`RUNTIME_FIELDS`, and
+        :data:`ELBO_ONLY_FIELDS` under another objective, so that a beta sweep of such runs is one run)."""
+        unused = ELBO_ONLY_FIELDS if self.objective != "elbo" else ()
         values = {
             k: v
             for k, v in self.to_dict().items()
-            if k not in RUNTIME_FIELDS and not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])
+            if k not in RUNTIME_FIELDS
+            and k not in unused
+            and not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])
         }
         return hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()
 

@@ -138,7 +138,8 @@ def evaluate_objective(
     iwae_samples: int = 0,
     objective: ObjectiveFn | None = None,
 ) -> dict[str, Any]:
-    """The terms of Eq. (7) averaged over all examples of ``windows`` (a ``MotionWindows``).
+    """The terms of the config's objective (Eq. 7, or posterior matching) averaged over all examples of
+    ``windows`` (a ``MotionWindows``).
 
     With ``iwae_samples = K > 0`` adds ``iwae`` (the K-sample bound, mean per example). Per-joint errors come
     back as lists of 22 floats. objective: from :func:`objective_function` (built from ``config`` if None).

@@ -249,3 +249,28 @@ def test_traced_canonical_frame_equals_the_preprocessing_one():
         C, C_inv = core._canonical_frame(head)
         torch.testing.assert_close(C, canonical_transform_from_reference(head), atol=1e-6, rtol=0)
         torch.testing.assert_close(C_inv @ C, torch.eye(4), atol=1e-6, rtol=0)
+
+
+def test_jit_streaming_snapshots_the_weights_and_follows_the_dtype():
+    """jit=True copies every weight (later training does not leak into it), works in float64, and a
+    head pose without any heading (lost tracking: zero rotation) gives the eager path's finite answer."""
+    model = build_model(tiny_config(2))
+    poses = torch.eye(4).expand(3, 4, 4).clone()
+    poses[:, :3, 3] = torch.tensor([[0.0, 1.6, 0.1], [-0.3, 1.0, 0.2], [0.3, 1.0, 0.2]])
+    stream = StreamingPredictor(model, jit=True)
+    before = torch.stack([stream.step(poses) for _ in range(3)])
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1)
+    stream.reset()
+    torch.testing.assert_close(torch.stack([stream.step(poses) for _ in range(3)]), before)
+    double = build_model(tiny_config(2)).double()
+    got = StreamingPredictor(double, jit=True).step(poses.double())
+    torch.testing.assert_close(got, StreamingPredictor(double).step(poses.double()), atol=1e-9, rtol=1e-9)
+    world = build_model(tiny_config(2).replace(frame="headset"))
+    lost = poses.clone()
+    lost[0, :3, :3] = 0.0
+    traced = StreamingPredictor(world, jit=True, canonicalize="headset").step(lost)
+    eager = StreamingPredictor(world, canonicalize="headset").step(lost)
+    assert torch.isfinite(traced).all()
+    torch.testing.assert_close(traced, eager, atol=1e-4, rtol=1e-4)
