@@ -218,6 +218,36 @@ def predict_per_frame(
     return torch.cat(out, 1 if num_samples else 0)
 
 
+@torch.no_grad()
+def conditioned_per_frame(model, windows: MotionWindows, num_samples: int, generator, frames, batch_size=32):
+    """As predict_per_frame with samples, but from q conditioned on the observed head and hands positions of
+    frame t (hmdlib.inference.condition_on_observed_positions). -> (mean [N, n, 22, 4, 4], samples [S, N, n, ...])
+    """
+    from hmdlib.inference import condition_on_observed_positions
+
+    model.eval()
+    H = model.history
+    means, draws = [], []
+    for batch in windows.iterate(batch_size, shuffle=False):
+        poses = batch.global_poses
+        B, L = poses.shape[:2]
+        f = torch.as_tensor(frames)
+        C = canonical_transforms(poses[:, f], windows.frame, windows.keep_height)  # [B, n, 4, 4]
+        hist = poses[:, :, list(HEAD_AND_HANDS)][:, history_indices(L, H)[f]]  # [B, n, H, 3, 4, 4]
+        local = C[:, :, None, None] @ hist
+        x = se3.to_features(local).flatten(-2)
+        n = x.shape[1]
+        q = model.encode_features(x.reshape(B * n, H, -1) if H > 1 else x[:, :, 0].reshape(B * n, -1))
+        observed = local[:, :, -1, :, :3, 3].reshape(B * n, 3, 3)  # frame t's head and hands, in C_t
+        post = condition_on_observed_positions(model.decode, q, observed)
+        eps = torch.randn((num_samples, B * n, model.latent_dim), generator=generator)
+        z = post.mean + (post.scale_tril @ eps[..., None])[..., 0]
+        back = se3.inverse(C)[:, :, None]
+        means.append(back @ model.decode(post.mean).reshape(B, n, 22, 4, 4))
+        draws.append(back @ model.decode(z).reshape(num_samples, B, n, 22, 4, 4))
+    return torch.cat(means, 0), torch.cat(draws, 1)
+
+
 # ---- metrics ------------------------------------------------------------------------------------------------
 def test_targets(windows: MotionWindows) -> torch.Tensor:
     return torch.cat([b.global_poses for b in windows.iterate(256, shuffle=False)])
@@ -230,7 +260,7 @@ def metrics_of(pred, windows) -> dict:
 
 
 @torch.no_grad()
-def diversity_of(model, windows, num_samples: int, seed: int) -> dict:
+def diversity_of(model, windows, num_samples: int, seed: int, condition: bool = False) -> dict:
     """APD and per-part spread of ``num_samples`` samples of q(z|x), and the best-of-S error, at a few frames;
     ``spread_vs_error``: per body part, the spread beside the error of the decoded posterior mean, their
     ratio and their rank correlation over the frames (hmdlib.inference.spread_and_error)."""
@@ -239,8 +269,11 @@ def diversity_of(model, windows, num_samples: int, seed: int) -> dict:
 
     frames = [f for f in DIVERSITY_FRAMES if f < windows.length]
     g = torch.Generator().manual_seed(seed)
-    samples = predict_per_frame(model, windows, num_samples, g, frames)  # [S, N, n, 22, 4, 4]
-    mean = predict_per_frame(model, windows, 0, frames=frames)  # [N, n, 22, 4, 4]
+    if condition:  # q conditioned on frame t's observed head and hands positions
+        mean, samples = conditioned_per_frame(model, windows, num_samples, g, frames)
+    else:
+        samples = predict_per_frame(model, windows, num_samples, g, frames)  # [S, N, n, 22, 4, 4]
+        mean = predict_per_frame(model, windows, 0, frames=frames)  # [N, n, 22, 4, 4]
     truth = test_targets(windows)[:, frames]
     s = samples.movedim(0, 2)  # [N, n, S, 22, 4, 4]
     spread = spread_by_body_part(s)
@@ -444,8 +477,10 @@ def cmd_diversity(args) -> None:
                 f"--checkpoints {name}: {checkpoint} is a model-0 checkpoint (no headset input)"
             )
         t0 = time.perf_counter()
-        div = diversity_of(model, test, args.num_samples, args.seed)
+        div = diversity_of(model, test, args.num_samples, args.seed, condition=args.condition)
         m = metrics_of(predict_per_frame(model, test), test)
+        if args.condition:  # the metrics of the conditioned mean, at the frames diversity_of scores
+            name = f"{name}+conditioned"
         rows[name] = {
             "checkpoint": str(checkpoint),
             "setting": model.setting,
@@ -702,6 +737,11 @@ def build_parser() -> argparse.ArgumentParser:
     common(d)
     d.add_argument(
         "--checkpoints", nargs="+", required=True, metavar="NAME=PATH", help="trained models 1-4 to compare"
+    )
+    d.add_argument(
+        "--condition",
+        action="store_true",
+        help="condition q on each frame's observed head and hands positions before sampling (rows NAME+conditioned)",
     )
     d.set_defaults(func=cmd_diversity)
 

@@ -27,7 +27,11 @@ from hmdlib.inference.diversity import (
     spread_by_body_part,
 )
 from hmdlib.inference.errors import InferenceInputError
-from hmdlib.inference.latent_posterior import HeadHandsLatentPosterior, global_poses_of
+from hmdlib.inference.latent_posterior import (
+    HeadHandsLatentPosterior,
+    condition_on_observed_positions,
+    global_poses_of,
+)
 from hmdlib.inference.mcmc import (
     MAPEstimate,
     MCMCResult,
@@ -39,6 +43,7 @@ from hmdlib.inference.mcmc import (
 )
 
 __all__ = [
+    "condition_on_observed_positions",
     "autocorrelation_is_reliable",
     "autocorrelation_time",
     "effective_sample_size",

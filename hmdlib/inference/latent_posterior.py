@@ -31,7 +31,7 @@ from hmdlib.skeleton import HEAD_AND_HANDS, NUM_JOINTS
 
 Tensor = torch.Tensor
 
-__all__ = ["HeadHandsLatentPosterior", "global_poses_of"]
+__all__ = ["HeadHandsLatentPosterior", "condition_on_observed_positions", "global_poses_of"]
 
 
 def global_poses_of(decoded) -> Tensor:
@@ -146,3 +146,82 @@ class HeadHandsLatentPosterior:
         return out[0] if single else out
 
     __call__ = log_prob
+
+
+def condition_on_observed_positions(
+    decode: Callable[[Tensor], Tensor],
+    q: torch.distributions.Normal,
+    observed_positions: Tensor,
+    joints: Sequence[int] = HEAD_AND_HANDS,
+    sigma_translation: float = SIGMA_TRANSLATION,
+    steps: int = 5,
+) -> torch.distributions.MultivariateNormal:
+    """An encoder's Gaussian ``q(z)`` conditioned on the observed joints' positions, per example.
+
+    Treats ``q = N(mu, diag sigma^2)`` as a prior and ``x_j ~ N(G(z)_j, s1^2 I)`` (the translation part of the
+    likelihood of Eqs. 4-5) as the observation of ``joints``, and linearises G: the iterated Kalman /
+    Gauss-Newton update ``z_{k+1} = A^-1 (P mu + J^T (r_k + J z_k) / s1^2)``, with ``P = diag(sigma^-2)``,
+    ``J = dG_obs/dz`` at ``z_k``, ``r_k = x_obs - G_obs(z_k)`` and ``A = P + J^T J / s1^2``, which is exact
+    for a linear G in one step; each step is shortened (halved up to 4 times) until it lowers
+    ``(z - mu)^T P (z - mu) / 2 + |x_obs - G_obs(z)|^2 / (2 s1^2)``, else that example stays put. The result, ``N(z_K, A^-1)``, keeps q's spread in the directions the observed
+    joints do not constrain (the legs) and shrinks it where they do (the hands), at the cost of one Jacobian
+    (``3 |joints|`` backward passes over the batch) and up to 5 decodes per step; it is a Gaussian
+    (Laplace-type) approximation at the last linearisation, not MCMC.
+
+    decode: ``(N, d) -> (N, 22, 4, 4)`` global poses (or an object :func:`global_poses_of` reads), in the frame
+    of ``observed_positions``; q: batch shape (N, d); observed_positions: (N, len(joints), 3) metres.
+    Returns a ``MultivariateNormal`` with batch shape (N,) and event shape (d,).
+    """
+    mu, var = q.loc.detach(), q.scale.detach() ** 2
+    if mu.ndim != 2:
+        raise InferenceInputError(f"q must have batch shape (N, d), got {tuple(mu.shape)}")
+    joints = list(joints)
+    n, d = mu.shape
+    if observed_positions.shape != (n, len(joints), 3):
+        raise InferenceInputError(
+            f"observed_positions must have shape ({n}, {len(joints)}, 3), got {tuple(observed_positions.shape)}"
+        )
+    if steps < 1:
+        raise InferenceInputError(f"steps must be >= 1, got {steps}")
+    y = observed_positions.to(mu).reshape(n, -1)  # (N, 3 J)
+    prior_precision = torch.diag_embed(1.0 / var)
+    s2 = float(sigma_translation) ** 2
+
+    def observed_of(z: Tensor) -> Tensor:
+        return global_poses_of(decode(z))[:, joints, :3, 3].reshape(n, -1)  # (N, 3 J)
+
+    def objective(z: Tensor, g: Tensor) -> Tensor:  # -log(prior x likelihood) up to a constant, (N,)
+        return 0.5 * (((z - mu) ** 2) / var).sum(-1) + 0.5 * ((y - g) ** 2).sum(-1) / s2
+
+    z = mu
+    for _ in range(steps):
+        zk = z.detach().requires_grad_(True)
+        with torch.enable_grad():
+            g = observed_of(zk)
+            rows = [
+                torch.autograd.grad(g[:, k].sum(), zk, retain_graph=k + 1 < g.shape[1])[0]
+                for k in range(g.shape[1])
+            ]
+        J = torch.stack(rows, 1)  # (N, 3 J, d): each example's output depends on its own z only
+        zk, g = zk.detach(), g.detach()
+        A = prior_precision + J.transpose(1, 2) @ J / s2
+        b = (
+            prior_precision @ mu[..., None]
+            + J.transpose(1, 2) @ (y - g + (J @ zk[..., None])[..., 0])[..., None] / s2
+        )
+        step = torch.linalg.solve(A, b)[..., 0] - zk
+        # backtracking: the largest of 1, 1/2, ..., 1/16 of the Gauss-Newton step that lowers the objective
+        best, best_value = zk, objective(zk, g)
+        done = torch.zeros(n, dtype=torch.bool, device=mu.device)
+        with torch.no_grad():
+            for t in (1.0, 0.5, 0.25, 0.125, 0.0625):
+                candidate = zk + t * step
+                value = objective(candidate, observed_of(candidate))
+                better = (value < best_value) & ~done
+                best = torch.where(better[:, None], candidate, best)
+                best_value = torch.where(better, value, best_value)
+                done |= better
+                if bool(done.all()):
+                    break
+        z = best
+    return torch.distributions.MultivariateNormal(z, precision_matrix=A)

@@ -105,3 +105,59 @@ def test_mcmc_recovers_the_true_latent(toy_problem):
     # the two runs, from the MAP ball and from q, agree: R-hat over their ensemble means (one chain per run)
     ensemble_means = np.stack([r.post_burn_in().mean(1) for r in runs])
     assert np.all(split_rhat(ensemble_means) < 1.1)
+
+
+def test_conditioning_on_positions_is_the_exact_posterior_for_a_linear_decoder():
+    """Translations linear in z: one step gives the closed-form Gaussian posterior of prior x observation."""
+    from hmdlib.geometry import se3, so3
+    from hmdlib.inference import InferenceInputError, condition_on_observed_positions
+
+    g = torch.Generator().manual_seed(0)
+    n, d = 5, 4
+    M = torch.randn(d, 22 * 3, generator=g, dtype=torch.float64)
+
+    def decode(z):
+        return se3.from_rotation_translation(
+            so3.identity((z.shape[0], 22), dtype=z.dtype), (z @ M).reshape(-1, 22, 3)
+        )
+
+    q = torch.distributions.Normal(torch.randn(n, d, generator=g, dtype=torch.float64),
+                                   torch.rand(n, d, generator=g, dtype=torch.float64) + 0.5)  # fmt: skip
+    observed = torch.randn(n, 3, 3, generator=g, dtype=torch.float64)
+    s1 = 0.3
+    post = condition_on_observed_positions(decode, q, observed, sigma_translation=s1, steps=1)
+    H = M.reshape(d, 22, 3)[:, list(HEAD_AND_HANDS)].reshape(d, 9).T  # (9, d): x_obs = H z
+    for i in range(n):
+        P = torch.diag(q.scale[i] ** -2)
+        cov = torch.linalg.inv(P + H.T @ H / s1**2)
+        mean = cov @ (P @ q.loc[i] + H.T @ observed[i].reshape(9) / s1**2)
+        torch.testing.assert_close(post.mean[i], mean)
+        torch.testing.assert_close(post.covariance_matrix[i], cov)
+    with pytest.raises(InferenceInputError, match="observed_positions"):
+        condition_on_observed_positions(decode, q, observed[:, :2])
+
+
+def test_conditioning_pins_the_observed_joints_of_a_nonlinear_decoder():
+    """On a nonlinear decoder the iterated update moves the mean onto the observation and narrows the
+    observed joints' spread far more than the other joints'."""
+    from hmdlib.inference import condition_on_observed_positions, per_joint_spread
+    from hmdlib.skeleton import LEGS
+    from tests.inference.toy_decoders import LinearAxisAngleDecoder
+
+    decode = LinearAxisAngleDecoder(latent_dim=16)  # more latent directions than the 9 observed numbers
+    g = torch.Generator().manual_seed(1)
+    z_true = torch.randn(8, 16, generator=g, dtype=torch.float64)
+    observed = decode(z_true)[:, list(HEAD_AND_HANDS), :3, 3]
+    q = torch.distributions.Normal(z_true + 0.3 * torch.randn(8, 16, generator=g, dtype=torch.float64),
+                                   torch.full((8, 16), 0.5, dtype=torch.float64))  # fmt: skip
+    post = condition_on_observed_positions(decode, q, observed, sigma_translation=0.02, steps=8)
+    fit = lambda z: (decode(z)[:, list(HEAD_AND_HANDS), :3, 3] - observed).norm(dim=-1).mean()  # noqa: E731
+    assert fit(post.mean) < 0.1 * fit(q.loc)
+    eps = torch.randn(64, 8, 16, generator=g, dtype=torch.float64)
+    z_q = q.loc + q.scale * eps
+    z_post = post.mean + (post.scale_tril @ eps[..., None])[..., 0]
+    before = per_joint_spread(decode(z_q.flatten(0, 1)).reshape(64, 8, 22, 4, 4).movedim(0, 1))
+    after = per_joint_spread(decode(z_post.flatten(0, 1)).reshape(64, 8, 22, 4, 4).movedim(0, 1))
+    hands = (after[:, list(HEAD_AND_HANDS)] / before[:, list(HEAD_AND_HANDS)]).mean()
+    legs = (after[:, list(LEGS)] / before[:, list(LEGS)]).mean()
+    assert hands < 0.2 and hands < 0.5 * legs
