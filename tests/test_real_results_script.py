@@ -98,6 +98,16 @@ def test_tiny_synthetic_run_and_report(rr, tmp_path):
     assert "model 2 (head+hands, 16 frames)" in text.split(begin)[1]
     assert rr.main(["report", "--out", str(out), "--update-docs", str(doc), "--block", "a b"]) == 2
 
+    # diversity of a checkpoint, plain and conditioned on the observed head and hands
+    model4 = out / "pelvis" / "model4" / "checkpoint.pt"
+    args = ["diversity", *base, "--checkpoints", f"m4={model4}"]
+    assert rr.main(args) == 0 and rr.main([*args, "--condition"]) == 0
+    rows = json.loads((out / "pelvis" / "diversity.json").read_text())
+    assert set(rows) == {"m4", "m4+conditioned"}
+    plain, conditioned = (rows[k]["spread_vs_error"]["head_and_hands"] for k in ("m4", "m4+conditioned"))
+    assert conditioned["error"] < plain["error"]  # the conditioned mean fits the observed joints better
+    assert rr.main(["diversity", *base, "--checkpoints", "m4"]) == 2  # NAME=PATH expected
+
 
 def test_per_frame_prediction(rr):
     """Shapes of the mean and of samples; predicting a subset of frames gives the same poses."""
