@@ -185,6 +185,23 @@ def history_indices(length: int, history: int) -> torch.Tensor:
     return (t - (history - 1) + torch.arange(history)[None]).clamp_min(0)  # padded with frame 0
 
 
+def _frame_inputs(model, windows: MotionWindows, batch, f: torch.Tensor):
+    """Frames f of each window of a batch in the canonical frame of each frame t, with their history.
+
+    -> C [B, n, 4, 4] (window frame -> frame t's), the encoder's input poses in it [B, n, H, J, 4, 4]
+    (J = 22 for model 0, else head and hands), q(z | .) with batch shape [B * n, d].
+    """
+    poses = batch.global_poses
+    B, L = poses.shape[:2]
+    C = canonical_transforms(poses[:, f], windows.frame, windows.keep_height)  # [B, n, 4, 4]
+    joints = list(range(22)) if model.setting == 0 else list(HEAD_AND_HANDS)
+    local = C[:, :, None, None] @ poses[:, :, joints][:, history_indices(L, model.history)[f]]
+    x = se3.to_features(local).flatten(-2)  # [B, n, H, 12 J]
+    n, H = x.shape[1], model.history
+    q = model.encode_features(x.reshape(B * n, H, -1) if H > 1 else x[:, :, 0].reshape(B * n, -1))
+    return C, local, q
+
+
 @torch.no_grad()
 def predict_per_frame(
     model, windows: MotionWindows, num_samples: int = 0, generator=None, frames=None, batch_size=32
@@ -195,18 +212,11 @@ def predict_per_frame(
     frames: which frames of each window (default all L).
     """
     model.eval()
-    H = model.history
     out = []
     for batch in windows.iterate(batch_size, shuffle=False):
-        poses = batch.global_poses
-        B, L = poses.shape[:2]
-        f = torch.arange(L) if frames is None else torch.as_tensor(frames)
-        C = canonical_transforms(poses[:, f], windows.frame, windows.keep_height)  # [B, n, 4, 4]
-        joints = list(range(22)) if model.setting == 0 else list(HEAD_AND_HANDS)
-        hist = poses[:, :, joints][:, history_indices(L, H)[f]]  # [B, n, H, J, 4, 4]
-        x = se3.to_features(C[:, :, None, None] @ hist).flatten(-2)  # [B, n, H, 12 J]
-        n = x.shape[1]
-        q = model.encode_features(x.reshape(B * n, H, -1) if H > 1 else x[:, :, 0])
+        f = torch.arange(batch.global_poses.shape[1]) if frames is None else torch.as_tensor(frames)
+        C, _, q = _frame_inputs(model, windows, batch, f)
+        B, n = C.shape[:2]
         loc, scale = q.loc.reshape(B, n, -1), q.scale.reshape(B, n, -1)
         if num_samples:
             eps = torch.randn((num_samples, *loc.shape), generator=generator)
@@ -226,18 +236,10 @@ def conditioned_per_frame(model, windows: MotionWindows, num_samples: int, gener
     from hmdlib.inference import condition_on_observed_positions
 
     model.eval()
-    H = model.history
     means, draws = [], []
     for batch in windows.iterate(batch_size, shuffle=False):
-        poses = batch.global_poses
-        B, L = poses.shape[:2]
-        f = torch.as_tensor(frames)
-        C = canonical_transforms(poses[:, f], windows.frame, windows.keep_height)  # [B, n, 4, 4]
-        hist = poses[:, :, list(HEAD_AND_HANDS)][:, history_indices(L, H)[f]]  # [B, n, H, 3, 4, 4]
-        local = C[:, :, None, None] @ hist
-        x = se3.to_features(local).flatten(-2)
-        n = x.shape[1]
-        q = model.encode_features(x.reshape(B * n, H, -1) if H > 1 else x[:, :, 0].reshape(B * n, -1))
+        C, local, q = _frame_inputs(model, windows, batch, torch.as_tensor(frames))
+        B, n = C.shape[:2]
         observed = local[:, :, -1, :, :3, 3].reshape(B * n, 3, 3)  # frame t's head and hands, in C_t
         post = condition_on_observed_positions(model.decode, q, observed)
         eps = torch.randn((num_samples, B * n, model.latent_dim), generator=generator)
