@@ -260,6 +260,37 @@ def train(
         best_state, best_metrics, history = payload["model_state"], payload["metrics"], payload["history"]
         resumed = True
 
+    def validate() -> dict[str, Any]:  # common random numbers: the same generator seed every epoch
+        return evaluate_objective(
+            model,
+            data.validation,
+            config,
+            torch.Generator(device=device).manual_seed(config.seed + 3),
+            objective=objective,
+        )
+
+    def checkpoint(finished: bool, stopped_early: bool, epoch: int) -> None:
+        save_checkpoint(
+            path,
+            _payload(
+                config,
+                manifest_hash=manifest_hash,
+                decoder_sha=decoder_sha,
+                best_state=best_state,
+                best_metrics=best_metrics,
+                history=history,
+                finished=finished,
+                stopped_early=stopped_early,
+                model=model,
+                optimizer=optimizer,
+                shuffle_gen=shuffle_gen,
+                noise_gen=noise_gen,
+                epoch=epoch,
+                best_loss=best_loss,
+                bad_epochs=bad_epochs,
+            ),
+        )
+
     epochs = range(start_epoch, config.max_epochs)
     bar = None
     if progress:
@@ -307,13 +338,7 @@ def train(
                 )
         train_terms = {k: v / max(n_batches, 1) for k, v in sums.items()}
         if has_validation:
-            val_terms = evaluate_objective(
-                model,
-                data.validation,
-                config,
-                torch.Generator(device=device).manual_seed(config.seed + 3),
-                objective=objective,
-            )
+            val_terms = validate()
         else:  # no validation windows: select on the training loss
             val_terms = dict(train_terms)
         entry = {
@@ -332,26 +357,7 @@ def train(
         stopped_early = config.patience > 0 and bad_epochs >= config.patience
         finished = stopped_early or epoch + 1 >= config.max_epochs
         if path is not None:
-            save_checkpoint(
-                path,
-                _payload(
-                    config,
-                    manifest_hash=manifest_hash,
-                    decoder_sha=decoder_sha,
-                    best_state=best_state,
-                    best_metrics=best_metrics,
-                    history=history,
-                    finished=finished,
-                    stopped_early=stopped_early,
-                    model=model,
-                    optimizer=optimizer,
-                    shuffle_gen=shuffle_gen,
-                    noise_gen=noise_gen,
-                    epoch=epoch + 1,
-                    best_loss=best_loss,
-                    bad_epochs=bad_epochs,
-                ),
-            )
+            checkpoint(finished, stopped_early, epoch + 1)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(
@@ -365,38 +371,9 @@ def train(
         bar.close()
     trained = len(history) - (start_epoch if resumed else 0)
     if not best_metrics:  # max_epochs = 0: the initial weights
-        best_metrics = (
-            evaluate_objective(
-                model,
-                data.validation,
-                config,
-                torch.Generator(device=device).manual_seed(config.seed + 3),
-                objective=objective,
-            )
-            if has_validation
-            else {}
-        )
+        best_metrics = validate() if has_validation else {}
         if path is not None:
-            save_checkpoint(
-                path,
-                _payload(
-                    config,
-                    manifest_hash=manifest_hash,
-                    decoder_sha=decoder_sha,
-                    best_state=best_state,
-                    best_metrics=best_metrics,
-                    history=history,
-                    finished=True,
-                    stopped_early=False,
-                    model=model,
-                    optimizer=optimizer,
-                    shuffle_gen=shuffle_gen,
-                    noise_gen=noise_gen,
-                    epoch=0,
-                    best_loss=best_loss,
-                    bad_epochs=bad_epochs,
-                ),
-            )
+            checkpoint(True, False, 0)
     model.load_state_dict(best_state, strict=True)
     model.eval()
     return TrainResult(model, config, history, best_metrics, path, trained, resumed, False, stopped_early)
