@@ -100,7 +100,7 @@ class StreamingPredictor:
             return self._step_headset(head_and_hands)
         x = head_and_hands
         if x.shape[-2:] == (4, 4):
-            x = torch.cat([x[..., :3, 3], x[..., :3, :3].flatten(-2)], -1)
+            x = se3.to_features(x)
         x = x.reshape(1, 36)
         model = self.model
         if not model.is_sequence_model:
@@ -393,7 +393,7 @@ class _PoseWindowCore(torch.nn.Module):
         if self.canonicalize:
             C, C_inv = self._canonical_frame(window[-1, 0])
             window = C @ window
-        x = torch.cat([window[..., :3, 3], window[..., :3, :3].flatten(-2)], -1).reshape(window.shape[0], 36)
+        x = se3.to_features(window).reshape(window.shape[0], 36)
         body = self.core(torch.addmm(self.b_embed, x, self.w_embed)[None] if self.sequence else x)
         return C_inv @ body if self.canonicalize else body
 
