@@ -309,6 +309,8 @@ def model_config(setting: int, args, frame: str, run_dir: Path):
         overrides.append(f"beta={args.beta}")
     if setting in (3, 4):
         overrides.append(f'decoder_checkpoint="{run_dir / "model0" / "checkpoint.pt"}"')
+    if setting == 0 and getattr(args, "model0_decoder", None) is not None:  # a full-body encoder for that run's decoder
+        overrides.append(f'decoder_checkpoint="{args.model0_decoder}"')
     return load_config(CONFIG_DIR / f"model{setting}.toml", overrides + list(args.set))
 
 
@@ -726,6 +728,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--patience", type=int, default=4)
     r.add_argument("--run-minutes", type=float, default=6.0, help="wall-clock cap per model (0 = none)")
     r.add_argument("--mlp-epochs", type=int, default=30, help="MLP baseline epoch limit (early stopping)")
+    r.add_argument(
+        "--model0-decoder",
+        type=Path,
+        default=None,
+        metavar="CHECKPOINT",
+        help="model 0 freezes this run's decoder and trains only its full-body encoder (recalibration)",
+    )
     r.set_defaults(func=cmd_run)
 
     b = sub.add_parser("beta-check", help="quick choice of beta on the validation split")

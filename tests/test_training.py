@@ -360,3 +360,79 @@ def test_matched_variance_fits_the_mean_by_the_likelihood_and_the_spread_by_matc
     assert terms["loss"].item() == pytest.approx(expected.item(), rel=1e-4)
     with pytest.raises(ValueError, match="mean_from"):
         posterior_matching_terms(model, model0.model.encoder, batch, mean_from="prior")
+
+
+# ---- recalibrating models 1 and 2 (docs/models.md) -------------------------------------------------------
+def test_decoder_checkpoint_only_where_a_decoder_is_frozen():
+    for setting in (1, 2):
+        with pytest.raises(ConfigError, match="trains its own decoder"):
+            tiny(setting, decoder_checkpoint="runs/model2/checkpoint.pt")
+    assert not tiny(0).has_frozen_decoder
+    assert tiny(0, decoder_checkpoint="runs/model2/checkpoint.pt").has_frozen_decoder
+    with pytest.raises(ConfigError, match="settings 3 and 4"):
+        tiny(0, decoder_checkpoint="runs/model2/checkpoint.pt", likelihood="head_and_hands")
+    with pytest.raises(ConfigError, match="posterior matching"):
+        tiny(0, decoder_checkpoint="runs/model2/checkpoint.pt", objective="matched_variance")
+
+
+def test_recalibrating_model2_keeps_its_decoder(tmp_path):
+    """Setting 0 on model 2's checkpoint trains only a full-body encoder for model 2's (frozen) decoder; a
+    matched-variance setting-4 run on that checkpoint refits the sequence encoder under the same decoder."""
+    from hmdlib.models import build_model
+    from hmdlib.training.checkpoint import file_sha256
+
+    data = tiny_training_data()
+    model2 = train(tiny(2, max_epochs=1), data, tmp_path / "m2")
+    decoder2 = model2.model.decoder.state_dict()
+    config0 = tiny(0, max_epochs=3, lr=3e-3, decoder_checkpoint=str(model2.checkpoint_path))
+    fresh = build_model(config0)
+    assert not any(p.requires_grad for p in fresh.decoder.parameters())
+    assert all(p.requires_grad for p in fresh.encoder.parameters())
+    full_body = train(config0, data, tmp_path / "m0")
+    losses = [h["val_loss"] for h in full_body.history]
+    assert losses[-1] < losses[0]
+    payload = torch.load(full_body.checkpoint_path, weights_only=True)
+    assert payload["decoder_checkpoint_sha256"] == file_sha256(model2.checkpoint_path)
+
+    config4 = tiny(
+        4, max_epochs=1, objective="matched_variance", decoder_checkpoint=str(full_body.checkpoint_path)
+    )
+    recalibrated = train(config4, data, tmp_path / "m4")
+    for model in (full_body.model, recalibrated.model, load_checkpoint(recalibrated.checkpoint_path)[0]):
+        for k, v in model.decoder.state_dict().items():
+            assert torch.equal(v, decoder2[k])
+    assert not torch.equal(
+        recalibrated.model.encoder.state_dict()["output.weight"],
+        model2.model.encoder.state_dict()["output.weight"],
+    )
+    with pytest.raises(CheckpointError, match="latent_dim"):
+        build_model(config0.replace(latent_dim=5))
+    with pytest.raises(CheckpointError, match="frame"):
+        build_model(config0.replace(frame="headset"))
+    # the teacher of matching must be a full-body encoder: model 2's own checkpoint is refused
+    with pytest.raises(CheckpointError, match="setting 2"):
+        train(config4.replace(decoder_checkpoint=str(model2.checkpoint_path)), data)
+
+
+def test_recalibration_recipe_runs_from_the_cli(tmp_path, capsys):
+    """The three ``hmd train`` calls of docs/models.md, "Recalibrating models 1 and 2", on the smoke config."""
+    smoke = ["train", "--config", str(ROOT / "configs" / "smoke.toml"), "--set", "max_epochs=1"]
+    m2, m0, m4 = (tmp_path / n for n in ("model2", "model2_full_body", "model2_recalibrated"))
+    assert hmd_main([*smoke, "--set", "setting=2", "--run-dir", str(m2)]) == 0
+    assert (
+        hmd_main(
+            [*smoke, "--set", "setting=0", "--set", f'decoder_checkpoint="{m2 / CHECKPOINT_NAME}"']
+            + ["--run-dir", str(m0)]
+        )
+        == 0
+    )
+    recalibrate = [*smoke, "--set", "setting=4", "--set", f'decoder_checkpoint="{m0 / CHECKPOINT_NAME}"']
+    assert hmd_main([*recalibrate, "--set", 'objective="matched_variance"', "--run-dir", str(m4)]) == 0
+    capsys.readouterr()
+    decoder2 = load_checkpoint(m2 / CHECKPOINT_NAME)[0].decoder.state_dict()
+    for k, v in load_checkpoint(m4 / CHECKPOINT_NAME)[0].decoder.state_dict().items():
+        assert torch.equal(v, decoder2[k])
+    # a setting-4 run straight on model 2's checkpoint has no full-body teacher: a clear error
+    wrong = [*smoke, "--set", "setting=4", "--set", f'decoder_checkpoint="{m2 / CHECKPOINT_NAME}"']
+    assert hmd_main([*wrong, "--run-dir", str(tmp_path / "wrong")]) == 2
+    assert "expected setting 0" in capsys.readouterr().err

@@ -138,7 +138,8 @@ def build_model(config, generator: torch.Generator | None = None, load_decoder: 
     (default: one seeded with ``config.seed``; the global RNG is neither used nor advanced).
 
     For settings 3 and 4 with ``load_decoder=True`` the decoder is loaded from ``config.decoder_checkpoint``
-    (a setting-0 checkpoint with the same decoder hyperparameters) and frozen. Raises ConfigError when the
+    (a setting-0 checkpoint with the same decoder hyperparameters) and frozen; so is setting 0's when it names
+    a ``decoder_checkpoint`` (of any setting). Raises ConfigError when the
     checkpoint is missing or incompatible.
     """
     from hmdlib.errors import ConfigError

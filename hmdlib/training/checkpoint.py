@@ -147,11 +147,12 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"):
 
 
 def load_decoder_state(path: str | Path, config) -> dict[str, torch.Tensor]:
-    """The decoder weights of a setting-0 checkpoint, for settings 3 and 4 (checked against ``config``).
+    """The decoder weights that ``config`` freezes, checked against it: those of a setting-0 checkpoint for
+    settings 3 and 4, of a checkpoint of any setting for setting 0 (a full-body encoder for its decoder).
 
-    Raises CheckpointError when the file is not a model-0 checkpoint or its decoder differs in shape.
+    Raises CheckpointError when the file is of the wrong setting or its decoder differs in shape or frame.
     """
-    return load_model0_state(path, config, "decoder")
+    return _checked_part(path, config, "decoder", require_setting_0=config.setting != 0)
 
 
 def load_model0_state(path: str | Path, config, part: str) -> dict[str, torch.Tensor]:
@@ -160,12 +161,16 @@ def load_model0_state(path: str | Path, config, part: str) -> dict[str, torch.Te
 
     Raises CheckpointError when the file is not a model-0 checkpoint or does not fit ``config``.
     """
+    return _checked_part(path, config, part, require_setting_0=True)
+
+
+def _checked_part(path, config, part: str, require_setting_0: bool) -> dict[str, torch.Tensor]:
     if part not in ("decoder", "encoder"):
         raise ValueError(f"part must be 'decoder' or 'encoder', got {part!r}")
     path = Path(path)
     payload = read_checkpoint(path)
     source = _config_from(payload, path)
-    if source.setting != 0:
+    if require_setting_0 and source.setting != 0:
         raise CheckpointError(
             f"decoder checkpoint {path} is from setting {source.setting}, expected setting 0"
         )

@@ -96,7 +96,11 @@ class RunConfig:
     Data: ``data_source`` ("synthetic" or "real"), ``data_minutes`` and ``data_seed`` (synthetic),
     ``data_paths`` (real), ``frame`` ("pelvis" or "headset").
 
-    ``decoder_checkpoint``: a setting-0 checkpoint whose decoder settings 3 and 4 load and freeze.
+    ``decoder_checkpoint``: a setting-0 checkpoint whose decoder settings 3 and 4 load and freeze (and whose
+    encoder is the teacher of posterior matching). Setting 0 may name one too, of any setting (ours): it then
+    freezes that run's decoder and trains only the full-body encoder, the posterior ``q(z | x)`` of another
+    model's generative model, so that a setting-3/4 run on it recalibrates a model 1 or 2 (docs/models.md,
+    "Recalibrating models 1 and 2").
     ``device``: "auto" (CUDA when present, else CPU), "cpu", "cuda", "cuda:1", ...
     """
 
@@ -183,7 +187,13 @@ class RunConfig:
                 raise bad(name, "must be >= 0")
         if self.likelihood not in _LIKELIHOODS:
             raise bad("likelihood", f"must be one of {_LIKELIHOODS}")
-        if self.likelihood != "full_body" and not self.has_frozen_decoder:
+        if self.decoder_checkpoint and self.setting in (1, 2):
+            raise bad(
+                "decoder_checkpoint",
+                f"setting {self.setting} trains its own decoder; only settings 3, 4 (model 0's decoder) and 0 "
+                "(a full-body encoder for another run's decoder) load one",
+            )
+        if self.likelihood != "full_body" and self.setting not in (3, 4):
             raise bad(
                 "likelihood",
                 "only settings 3 and 4 (frozen decoder) can drop joints from the likelihood: "
@@ -195,7 +205,7 @@ class RunConfig:
             raise bad("objective", f"must be one of {_OBJECTIVES}")
         if self.objective != "elbo" and self.likelihood != "full_body":
             raise bad("likelihood", f"is a field of the ELBO; objective {self.objective!r} does not use it")
-        if self.objective != "elbo" and not self.has_frozen_decoder:
+        if self.objective != "elbo" and self.setting not in (3, 4):
             raise bad(
                 "objective",
                 "posterior matching needs model 0's encoder and decoder: settings 3 and 4 only",
@@ -221,8 +231,9 @@ class RunConfig:
 
     @property
     def has_frozen_decoder(self) -> bool:
-        """Settings 3 and 4 reuse model 0's decoder, frozen."""
-        return self.setting in (3, 4)
+        """Settings 3 and 4 reuse model 0's decoder, frozen; setting 0 with a ``decoder_checkpoint`` freezes
+        that run's decoder."""
+        return self.setting in (3, 4) or (self.setting == 0 and bool(self.decoder_checkpoint))
 
     @property
     def likelihood_joints(self) -> tuple[int, ...] | None:
