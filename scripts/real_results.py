@@ -309,7 +309,8 @@ def model_config(setting: int, args, frame: str, run_dir: Path):
         overrides.append(f"beta={args.beta}")
     if setting in (3, 4):
         overrides.append(f'decoder_checkpoint="{run_dir / "model0" / "checkpoint.pt"}"')
-    if setting == 0 and getattr(args, "model0_decoder", None) is not None:  # a full-body encoder for that run's decoder
+    # --model0-decoder: model 0 becomes a full-body encoder for that run's decoder (recalibration)
+    if setting == 0 and getattr(args, "model0_decoder", None) is not None:
         overrides.append(f'decoder_checkpoint="{args.model0_decoder}"')
     return load_config(CONFIG_DIR / f"model{setting}.toml", overrides + list(args.set))
 
