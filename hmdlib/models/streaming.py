@@ -10,6 +10,7 @@ measured latencies and the model sizes that fit a 200 us budget.
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import torch
@@ -37,9 +38,10 @@ class StreamingPredictor:
 
     model: an :class:`HmdVAE` of setting 1..4 (head and hands input), on the CPU or a GPU. The eager path
     (``jit=False``) reads the model's live weights at every step.
-    jit: pack the window -> pose function (features, embedding, encoder mean, decoder, forward
-    kinematics, and the canonicalisation with ``canonicalize="headset"``) into about 100 operators on
-    pre-transposed weights and compile it with ``torch.jit.trace`` + ``torch.jit.freeze`` at construction
+    jit: pack the window -> pose function (encoder mean, with the per-frame embedding folded into its input
+    layer, which reads the poses' 3x4 blocks directly; decoder; forward kinematics; with
+    ``canonicalize="headset"`` the change of frame, whose C is computed on the host from six scalars) into
+    about 100 operators on pre-transposed weights and compile it with ``torch.jit.trace`` + ``torch.jit.freeze`` at construction
     (a second or two, never at import): about 2x faster than eager at batch 1 on a CPU
     (benchmarks/bench_models.py, docs/models.md). The compiled function is specialised to batch 1 and
     **snapshots the weights**: build a new predictor after further training.
@@ -70,7 +72,9 @@ class StreamingPredictor:
         self.model = model.eval()
         self.jit = jit
         if jit:  # one trace: pose window -> (canonicalisation) -> features -> embedding -> packed core
-            self._core = _trace(_PoseWindowCore(model, _PackedCore(model), canonicalize == "headset"), model)
+            self._core = _trace(_PoseWindowCore(_PackedCore(model), canonicalize == "headset"), model)
+            first = next(model.parameters())
+            self._frames = _FramePair(first.dtype, first.device)
         else:
             self._core = _StreamingCore(model)
         self._ring: Tensor | None = None  # [1, 2T, E or 36]: frame c at c % T and c % T + T
@@ -93,9 +97,10 @@ class StreamingPredictor:
             poses = head_and_hands
             if poses.shape[-2:] != (4, 4):
                 poses = se3.from_features(poses.reshape(3, 12))
-            if not self.model.is_sequence_model:
-                return self._core(poses[None])
-            return self._core(self._push_pose(poses))
+            window = self._push_pose(poses) if self.model.is_sequence_model else poses[None]
+            if self.canonicalize is not None:
+                return self._core(window, *self._frames(_canonical_frame(poses[0])))
+            return self._core(window)
         if self.canonicalize is not None:
             return self._step_headset(head_and_hands)
         x = head_and_hands
@@ -170,6 +175,15 @@ def _affine(linear: torch.nn.Linear, rows: int | None = None) -> tuple[Tensor, T
     return w.t().clone(memory_format=torch.contiguous_format), b.clone()  # copies: a snapshot
 
 
+def _pose_block_order() -> Tensor:
+    """For each entry of the three poses' top 3x4 blocks ([3, 3, 4] row-major), its index in their
+    :func:`~hmdlib.geometry.se3.to_features` ([t, R.flatten()] per pose): input rows permuted by it read the
+    pose block directly, with no feature assembly in the trace."""
+    r, c = torch.meshgrid(torch.arange(3), torch.arange(4), indexing="ij")
+    per_pose = torch.where(c == 3, r, 3 + 3 * r + c).flatten()
+    return torch.cat([per_pose + 12 * j for j in range(3)])
+
+
 def _pack_conv(weight: Tensor) -> Tensor:
     """Conv1d weight [C_out, C_in, 3] -> [3 C_in, C_out], rows tap-major (k * C_in + c)."""
     c_out, c_in, k = weight.shape
@@ -223,13 +237,15 @@ class _PackedMLP(torch.nn.Module):
 
 
 class _PackedSequenceEncoder(torch.nn.Module):
-    """The sequence encoder's conv stack in time-major layout: embedding window [1, T, E] -> mean [1, d].
+    """The sequence encoder in time-major layout: pose blocks [T, 36] (:func:`_pose_block_order`) -> mean [1, d].
+
+    The per-frame embedding and the 1x1 input convolution of [embedding, position] are both affine with
+    nothing between them, so they fold into one [36, C] product whose [T, C] bias carries the positional term.
 
     Each kernel-3 convolution is one ``addmm`` on a [T, 3C] im2col matrix, which is a strided view of the
     zero-padded [T + 2, C] map (rows t..t+2 are contiguous); the GroupNorm(1) is one ``layer_norm`` over
-    [T, C] with the per-channel affine weights broadcast to [T, C]; the 1x1 input convolution of
-    [embedding, position] is one product whose bias carries the positional term; only the mean half of the
-    output layer is computed.
+    [T, C] with the per-channel affine weights broadcast to [T, C]; only the mean half of the output layer is
+    computed.
     """
 
     def __init__(self, enc, latent_dim: int):
@@ -238,11 +254,13 @@ class _PackedSequenceEncoder(torch.nn.Module):
         self.T, self.C = T, C
         self.act = enc.act
         w_in = enc.input.weight.detach()[:, :, 0]  # [C, E + 1]: embedding channels, then position
+        w_embed, b_embed = enc.embed.weight.detach(), enc.embed.bias.detach()  # [E, 36], [E]
+        bias = enc.position.reshape(T, 1) * w_in[:, E] + enc.input.bias.detach() + w_in[:, :E] @ b_embed
         _buffers(
             self,
             {
-                "w_in": w_in[:, :E].t().clone(memory_format=torch.contiguous_format),
-                "b_in": (enc.position.reshape(T, 1) * w_in[:, E] + enc.input.bias.detach()).contiguous(),
+                "w_in": (w_in[:, :E] @ w_embed).t()[_pose_block_order()].contiguous(),  # [36, C]
+                "b_in": bias.contiguous(),  # [T, C]
                 "zero_row": w_in.new_zeros(1, C),
             }.items(),
         )
@@ -269,8 +287,8 @@ class _PackedSequenceEncoder(torch.nn.Module):
         cols = padded.as_strided((self.T, 3 * self.C), (self.C, 1))  # row t = padded rows t, t+1, t+2
         return torch.addmm(b, cols, w)
 
-    def forward(self, e: Tensor) -> Tensor:
-        h = e[0] @ self.w_in + self.b_in  # [T, C] (addmm with a 2-D bias trips the JIT shape pass)
+    def forward(self, x: Tensor) -> Tensor:
+        h = x @ self.w_in + self.b_in  # [T, C] (addmm with a 2-D bias trips the JIT shape pass)
         for i, layer, eps, act in self.blocks:
             y = h
             if layer:
@@ -320,9 +338,11 @@ class _PackedDecoder(torch.nn.Module):
 
 
 class _PackedCore(torch.nn.Module):
-    """Same map as :class:`_StreamingCore` (tested to 1e-5), packed for batch 1; weights are copied (snapshot).
+    """The map of :class:`_StreamingCore`, embedding included, packed for batch 1 (the jit path is tested
+    against the eager one to 1e-5); weights are copied (a snapshot).
 
-    Input: the embedding window [1, T, E] (sequence models) or the features [1, 36]; output: [22, 4, 4].
+    Input: the pose blocks of the window [T, 36] (T = 1 for per-frame models; :func:`_pose_block_order`),
+    output: [22, 4, 4].
     """
 
     def __init__(self, model: HmdVAE):
@@ -333,6 +353,7 @@ class _PackedCore(torch.nn.Module):
                 self.encoder = _PackedSequenceEncoder(enc, d)
             else:
                 self.encoder = _PackedMLP(enc.input, enc.blocks, enc.act, enc.output, out_rows=d)
+                self.encoder.w_in = self.encoder.w_in[_pose_block_order()].contiguous()
             self.decoder = _PackedDecoder(model.decoder)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -342,66 +363,75 @@ class _PackedCore(torch.nn.Module):
 class _PoseWindowCore(torch.nn.Module):
     """Poses of the last T frames [T, 3, 4, 4] (T = 1 for per-frame models) -> body [22, 4, 4], all traced.
 
-    With ``canonicalize``: the canonical frame C of the newest head pose, the frames' features in it, and
+    With ``canonicalize``: the canonical frame C of the newest head pose, the frames' poses in it, and
     the body mapped back by C^-1 (world coordinates in and out), as ``StreamingPredictor._step_headset``.
-    Then the features, the encoder's per-frame embedding (sequence models) and the packed core.
+    Then the top 3x4 blocks of the poses into the packed core, whose input rows are permuted to read them.
     """
 
-    def __init__(self, model: HmdVAE, core: _PackedCore, canonicalize: bool):
+    def __init__(self, core: _PackedCore, canonicalize: bool):
         super().__init__()
         self.core = core
         self.canonicalize = canonicalize
-        self.sequence = model.is_sequence_model
-        if self.sequence:
-            _buffers(self, zip(("w_embed", "b_embed"), _affine(model.encoder.embed), strict=True))
-        first = next(model.parameters())
-        dtype, device = first.dtype, first.device
-        self.tiny = torch.finfo(dtype).tiny
-        # R_y(-psi) = cos(psi) A + sin(psi) B + E as 4x4 (E holds the fixed y axis and the homogeneous 1)
-        yaw_basis = torch.zeros(2, 4, 4, dtype=dtype, device=device)
-        yaw_basis[0, 0, 2], yaw_basis[0, 2, 0] = -1.0, 1.0  # sin(psi) part
-        yaw_basis[1, 0, 0], yaw_basis[1, 2, 2] = 1.0, 1.0  # cos(psi) part
-        fixed = torch.zeros(4, 4, dtype=dtype, device=device)
-        fixed[1, 1], fixed[3, 3] = 1.0, 1.0
-        _buffers(
-            self,
-            {
-                "yaw_basis": yaw_basis,
-                "fixed": fixed,
-                "ground": torch.tensor([1.0, 0.0, 1.0, 0.0], dtype=dtype, device=device),  # o_y := 0
-                "last_column": torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=device),
-                "no_heading": torch.tensor([0.0, 1.0], dtype=dtype, device=device),  # (sin 0, cos 0)
-            }.items(),
-        )
 
-    def _canonical_frame(self, head: Tensor) -> tuple[Tensor, Tensor]:
-        """``canonical_transform_from_reference(head)`` and its inverse, in about 15 operators.
-
-        ``psi = atan2(f_x, f_z)`` of the head's +Z axis on the ground (+Y when +Z is vertical), so
-        ``(sin psi, cos psi) = f / |f|`` without trigonometry; ``C = R_y(-psi) T(-o)``, ``C^-1 = T(o) R_y(psi)``.
-        """
-        forward, up = head[[0, 2], 2], head[[0, 2], 1]
-        f = torch.where(forward.norm() < 1e-3, up, forward)
-        n = f.norm()
-        # no heading at all (a zero rotation from lost tracking): psi = atan2(0, 0) = 0, as the reference
-        sin_cos = torch.where(n > 0, f / n.clamp_min(self.tiny), self.no_heading)
-        rotation = torch.tensordot(sin_cos, self.yaw_basis, 1) + self.fixed  # [4, 4], R_y(-psi)
-        shift = (head[:, 3] * self.ground)[:, None] * self.last_column  # the column o (o_y = 0) in a 4x4
-        return rotation - rotation @ shift, rotation.t() + shift
-
-    def forward(self, window: Tensor) -> Tensor:
+    def forward(self, window: Tensor, C: Tensor | None = None, C_inv: Tensor | None = None) -> Tensor:
         if self.canonicalize:
-            C, C_inv = self._canonical_frame(window[-1, 0])
-            window = C @ window
-        x = se3.to_features(window).reshape(window.shape[0], 36)
-        body = self.core(torch.addmm(self.b_embed, x, self.w_embed)[None] if self.sequence else x)
+            blocks = C[:3] @ window  # [T, 3, 3, 4]: the top rows of C P
+        else:
+            blocks = window[..., :3, :]
+        body = self.core(blocks.reshape(window.shape[0], 36))
         return C_inv @ body if self.canonicalize else body
+
+
+def _canonical_frame(head: Tensor) -> list[float]:
+    """``canonical_transform_from_reference(head)`` and its inverse, row-major (32 floats), from six scalars.
+
+    ``psi = atan2(f_x, f_z)`` of the head's +Z axis on the ground (+Y when +Z is vertical), so
+    ``(sin psi, cos psi) = f / |f|`` without trigonometry; ``C = R_y(-psi) T(-o)``, ``C^-1 = T(o) R_y(psi)``
+    with ``o`` the head position at height 0. In Python floats: as two dozen tensor operators on scalars
+    this cost 45 us a step at batch 1, more than the encoder's first layer.
+    """
+    (_, up_x, forward_x, o_x), _, (_, up_z, forward_z, o_z), _ = head.tolist()
+    f_x, f_z = (forward_x, forward_z) if forward_x**2 + forward_z**2 >= 1e-6 else (up_x, up_z)
+    n = math.hypot(f_x, f_z)
+    # no heading at all (a zero rotation from lost tracking): psi = atan2(0, 0) = 0, as the reference
+    s, c = (f_x / n, f_z / n) if n > 0 else (0.0, 1.0)
+    t_x, t_z = s * o_z - c * o_x, -s * o_x - c * o_z  # -R_y(-psi) o
+    C = (c, 0.0, -s, t_x, 0.0, 1.0, 0.0, 0.0, s, 0.0, c, t_z, 0.0, 0.0, 0.0, 1.0)
+    C_inv = (c, 0.0, s, o_x, 0.0, 1.0, 0.0, 0.0, -s, 0.0, c, o_z, 0.0, 0.0, 0.0, 1.0)
+    return [*C, *C_inv]
+
+
+class _FramePair:
+    """C and C^-1 for the trace: the 32 floats of :func:`_canonical_frame` written into one host buffer
+    through its numpy view (under 1 us, against 10 us for two ``torch.tensor`` calls), then viewed as two
+    [4, 4] (copied to the model's device when that is not the CPU)."""
+
+    def __init__(self, dtype: torch.dtype, device: torch.device):
+        self.host = torch.zeros(2, 4, 4, dtype=dtype)
+        try:
+            self.flat = self.host.numpy().reshape(-1)
+        except TypeError:  # a dtype numpy lacks (bfloat16): build the tensor each step
+            self.flat = None
+        self.device = device
+        self.pair = (self.host[0], self.host[1])
+
+    def __call__(self, values: list[float]) -> tuple[Tensor, Tensor]:
+        if self.flat is None:
+            self.host = torch.tensor(values, dtype=self.host.dtype).view(2, 4, 4)
+            self.pair = (self.host[0], self.host[1])
+        else:
+            self.flat[:] = values
+        if self.device.type == "cpu":
+            return self.pair
+        moved = self.host.to(self.device)
+        return moved[0], moved[1]
 
 
 def _trace(core: _PoseWindowCore, model: HmdVAE):
     first = next(model.parameters())
     frames = model.encoder.history if model.is_sequence_model else 1
-    example = torch.eye(4, dtype=first.dtype, device=first.device).expand(frames, 3, 4, 4).contiguous()
+    eye = torch.eye(4, dtype=first.dtype, device=first.device)
+    example = (eye.expand(frames, 3, 4, 4).contiguous(),) + ((eye, eye) if core.canonicalize else ())
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks become constants: intended
         # torch.jit is deprecated in favour of torch.compile, which measured slower here at batch 1

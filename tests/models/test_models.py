@@ -232,21 +232,19 @@ def test_headset_streaming_matches_predict_and_is_equivariant_to_the_world_frame
         StreamingPredictor(model, canonicalize="pelvis")
 
 
-def test_traced_canonical_frame_equals_the_preprocessing_one():
-    """The streaming trace's trigonometry-free C (and C^-1) against canonical_transform_from_reference,
+def test_streaming_canonical_frame_equals_the_preprocessing_one():
+    """The jit stream's trigonometry-free C (and C^-1) against canonical_transform_from_reference,
     for random head poses and for a head looking straight down (+Z vertical: the +Y fallback)."""
     from hmdlib.data.preprocess import canonical_transform_from_reference
     from hmdlib.geometry import so3
-    from hmdlib.models.streaming import _PackedCore, _PoseWindowCore
+    from hmdlib.models.streaming import _canonical_frame
 
-    model = build_model(tiny_config(2))
-    core = _PoseWindowCore(model, _PackedCore(model), canonicalize=True)
     g = torch.Generator().manual_seed(0)
     rotations = [so3.exp(torch.randn(3, generator=g)) for _ in range(20)]
     rotations.append(so3.exp(torch.tensor([torch.pi / 2, 0.0, 0.0])))  # +Z points down
     for R in rotations:
         head = se3.from_rotation_translation(R, torch.randn(3, generator=g))
-        C, C_inv = core._canonical_frame(head)
+        C, C_inv = torch.tensor(_canonical_frame(head)).view(2, 4, 4)
         torch.testing.assert_close(C, canonical_transform_from_reference(head), atol=1e-6, rtol=0)
         torch.testing.assert_close(C_inv @ C, torch.eye(4), atol=1e-6, rtol=0)
 
@@ -265,8 +263,11 @@ def test_jit_streaming_snapshots_the_weights_and_follows_the_dtype():
     stream.reset()
     torch.testing.assert_close(torch.stack([stream.step(poses) for _ in range(3)]), before)
     double = build_model(tiny_config(2)).double()
-    got = StreamingPredictor(double, jit=True).step(poses.double())
-    torch.testing.assert_close(got, StreamingPredictor(double).step(poses.double()), atol=1e-9, rtol=1e-9)
+    for canonicalize in (None, "headset"):
+        got = StreamingPredictor(double, jit=True, canonicalize=canonicalize).step(poses.double())
+        want = StreamingPredictor(double, canonicalize=canonicalize).step(poses.double())
+        assert got.dtype == torch.float64
+        torch.testing.assert_close(got, want, atol=1e-9, rtol=1e-9)
     world = build_model(tiny_config(2).replace(frame="headset"))
     lost = poses.clone()
     lost[0, :3, :3] = 0.0
