@@ -1,0 +1,65 @@
+"""The GPU path: ``device="auto"`` picks CUDA when present. The CUDA tests skip where there is none."""
+
+import pytest
+import torch
+
+from hmdlib.data import MotionWindows
+from hmdlib.geometry import se3
+from hmdlib.models import StreamingPredictor, predict
+from hmdlib.skeleton import HEAD_AND_HANDS
+from hmdlib.training import CHECKPOINT_NAME, RunConfig, load_checkpoint, train
+from hmdlib.training.loop import resolve_device
+from tests.models._data import tiny_training_data
+
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+TINY = dict(latent_dim=4, num_blocks=1, hidden_dim=16, sequence_channels=8, batch_size=8, patience=0)
+
+
+def test_auto_device_is_cuda_exactly_when_available(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_device("auto") == torch.device("cuda")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == torch.device("cpu")
+    assert resolve_device("cuda:1") == torch.device("cuda", 1)
+    assert RunConfig().device == "auto"
+
+
+@cuda
+@pytest.mark.parametrize("setting", [1, 2])
+def test_training_resuming_and_streaming_on_cuda(setting, tmp_path):
+    """On the GPU: training runs there, an interrupted run resumes to the uninterrupted one, the checkpoint
+    loads on the CPU, the first epoch agrees with the CPU's, and predict/streaming run on the device."""
+    data = tiny_training_data()
+    config = RunConfig(setting=setting, max_epochs=2, device="auto", **TINY)
+    full = train(config, data, tmp_path / "full")
+    assert next(full.model.parameters()).is_cuda
+
+    def interrupt(epoch, entry):
+        if epoch == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(config, data, tmp_path / "cut", callbacks=[interrupt])
+    resumed = train(config, data, tmp_path / "cut")
+    assert resumed.resumed
+    for a, b in zip(resumed.model.parameters(), full.model.parameters(), strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)  # CUDA kernels need not be bitwise deterministic
+
+    model, _, _ = load_checkpoint(tmp_path / "full" / CHECKPOINT_NAME)  # map_location: the CPU
+    assert next(model.parameters()).device.type == "cpu"
+    cpu = train(config.replace(device="cpu", max_epochs=1), data)
+    assert cpu.history[0]["val_loss"] == pytest.approx(full.history[0]["val_loss"], rel=0.02)
+
+    gpu_model = full.model
+    test: MotionWindows = data.test.subset(torch.arange(1))
+    on_gpu = predict(gpu_model, test)
+    torch.testing.assert_close(on_gpu.cpu(), predict(model, test), atol=1e-4, rtol=1e-4)
+    poses = test.batch(torch.arange(1)).global_poses[0][:, list(HEAD_AND_HANDS)].cuda()
+    jit, eager = StreamingPredictor(gpu_model, jit=True), StreamingPredictor(gpu_model)
+    for t in range(20):
+        got = jit.step(poses[t])
+        assert got.is_cuda
+        torch.testing.assert_close(got, eager.step(poses[t]), atol=1e-4, rtol=1e-4)
+    world = StreamingPredictor(gpu_model, jit=True, canonicalize="headset")
+    body = world.step(poses[0])
+    assert body.is_cuda and torch.isfinite(se3.to_features(body)).all()
