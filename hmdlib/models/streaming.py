@@ -41,10 +41,10 @@ class StreamingPredictor:
     jit: pack the window -> pose function (encoder mean, with the per-frame embedding folded into its input
     layer, which reads the poses' 3x4 blocks directly; decoder; forward kinematics; with
     ``canonicalize="headset"`` the change of frame, whose C is computed on the host from six scalars) into
-    about 100 operators on pre-transposed weights and compile it with ``torch.jit.trace`` + ``torch.jit.freeze`` at construction
-    (a second or two, never at import): about 2x faster than eager at batch 1 on a CPU
-    (benchmarks/bench_models.py, docs/models.md). The compiled function is specialised to batch 1 and
-    **snapshots the weights**: build a new predictor after further training.
+    about 100 operators on pre-transposed weights and compile it with ``torch.jit.trace`` +
+    ``torch.jit.freeze`` at construction (a second or two, never at import): about 2x faster than eager at
+    batch 1 on a CPU (benchmarks/bench_models.py, docs/models.md). The compiled function is specialised to
+    batch 1 and **snapshots the weights**: build a new predictor after further training.
     canonicalize: ``None`` (default) feeds the poses as given: they must already be in the model's frame,
     as in a window of :mod:`hmdlib.data.windows` (then steps match :func:`hmdlib.models.predict` with
     ``canonicalize="window"``). ``"headset"``, for a live stream in world coordinates with a model trained
