@@ -42,8 +42,9 @@ def test_training_resuming_and_streaming_on_cuda(setting, tmp_path):
         train(config, data, tmp_path / "cut", callbacks=[interrupt])
     resumed = train(config, data, tmp_path / "cut")
     assert resumed.resumed
+    # CUDA kernels need not be bitwise deterministic
     for a, b in zip(resumed.model.parameters(), full.model.parameters(), strict=True):
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)  # CUDA kernels need not be bitwise deterministic
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
 
     model, _, _ = load_checkpoint(tmp_path / "full" / CHECKPOINT_NAME)  # map_location: the CPU
     assert next(model.parameters()).device.type == "cpu"

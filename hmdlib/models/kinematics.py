@@ -38,7 +38,7 @@ class LevelKinematics(nn.Module):
         levels = skeleton.levels
         order = [j for level in levels for j in level]
         self._order = None if order == list(range(self.num_joints)) else order
-        self._inverse = None if self._order is None else [order.index(j) for j in range(self.num_joints)]
+        inverse = None if self._order is None else [order.index(j) for j in range(self.num_joints)]
         self._sizes = [len(level) for level in levels]
         # how each level reads its parents from the previous level's [..., k, 3, 4] tensor
         self._parents: list[tuple[str, object]] = []
@@ -49,12 +49,18 @@ class LevelKinematics(nn.Module):
             elif pos == list(range(pos[0], pos[0] + len(pos))):
                 self._parents.append(("slice", (pos[0], len(pos))))
             else:
-                self._parents.append(("index", pos))
+                self._parents.append(("index", len(self._parents)))
+                self.register_buffer(f"_parents{len(self._parents) - 1}", torch.tensor(pos), persistent=False)
         offsets = skeleton.offsets  # float64, cast to the input's dtype per call (as the skeleton's FK)
         if self._order is not None:
             offsets = offsets[order]
         self.register_buffer("offsets", offsets[1:].clone(), persistent=False)  # [J - 1, 3] non-root bones
         self.register_buffer("bottom", torch.tensor([[0.0, 0.0, 0.0, 1.0]]), persistent=False)
+        # index_select, not advanced indexing: a third of the cost at batch 1 (and a lighter backward)
+        self._has_inverse = inverse is not None
+        if self._has_inverse:
+            self.register_buffer("_order_index", torch.tensor(order), persistent=False)
+            self.register_buffer("_inverse", torch.tensor(inverse), persistent=False)
 
     def local_blocks(self, local_rotations: Tensor, root_position: Tensor) -> Tensor:
         """The local 3x4 blocks ``[Omega_j | o_j]`` (``o_0`` = root position), in level order.
@@ -62,7 +68,7 @@ class LevelKinematics(nn.Module):
         local_rotations: [..., J, 3, 3]; root_position: [..., 3] -> [..., J, 3, 4]
         """
         if self._order is not None:
-            local_rotations = local_rotations[..., self._order, :, :]
+            local_rotations = local_rotations.index_select(-3, self._order_index)
         batch = local_rotations.shape[:-3]
         offsets = self.offsets.to(local_rotations.dtype)
         trans = torch.cat([root_position[..., None, :], offsets.expand(*batch, -1, 3)], -2)
@@ -94,10 +100,12 @@ class LevelKinematics(nn.Module):
             if kind == "slice":
                 prev = prev.narrow(-3, arg[0], arg[1])
             elif kind == "index":
-                prev = prev[..., arg, :, :]
+                prev = prev.index_select(-3, getattr(self, f"_parents{arg}"))
+            elif prev.dim() == 3:  # "all" at batch 1: bmm reads the expanded parent without copying it
+                prev = prev.expand(local.shape[0], rows, 4)
             out.append(prev @ local)
         g = torch.cat(out, -3)
-        return g if self._inverse is None else g[..., self._inverse, :, :]
+        return g.index_select(-3, self._inverse) if self._has_inverse else g
 
     def forward(self, local_rotations: Tensor, root_position: Tensor) -> Tensor:
         """local_rotations: [..., J, 3, 3]; root_position: [..., 3] (same batch) -> global [R | t] [..., J, 3, 4]"""
