@@ -56,7 +56,8 @@ class LevelKinematics(nn.Module):
             offsets = offsets[order]
         self.register_buffer("offsets", offsets[1:].clone(), persistent=False)  # [J - 1, 3] non-root bones
         self.register_buffer("bottom", torch.tensor([[0.0, 0.0, 0.0, 1.0]]), persistent=False)
-        # index_select, not advanced indexing: a third of the cost at batch 1 (and a lighter backward)
+        # index_select, not advanced indexing: a third of the cost at batch 1; these two are permutations, so
+        # its backward (one addition per entry) is exact on any device
         self._has_inverse = inverse is not None
         if self._has_inverse:
             self.register_buffer("_order_index", torch.tensor(order), persistent=False)
@@ -99,8 +100,11 @@ class LevelKinematics(nn.Module):
             prev = out[-1]
             if kind == "slice":
                 prev = prev.narrow(-3, arg[0], arg[1])
-            elif kind == "index":
-                prev = prev.index_select(-3, getattr(self, f"_parents{arg}"))
+            elif (
+                kind == "index"
+            ):  # parents repeat here: index_select's CUDA backward would add them atomically
+                index = getattr(self, f"_parents{arg}")
+                prev = prev[..., index, :, :] if prev.requires_grad else prev.index_select(-3, index)
             elif prev.dim() == 3:  # "all" at batch 1: bmm reads the expanded parent without copying it
                 prev = prev.expand(local.shape[0], rows, 4)
             out.append(prev @ local)
