@@ -26,9 +26,12 @@ def test_auto_device_is_cuda_exactly_when_available(monkeypatch):
 
 @cuda
 @pytest.mark.parametrize("setting", [1, 2])
-def test_training_resuming_and_streaming_on_cuda(setting, tmp_path):
-    """On the GPU: training runs there, an interrupted run resumes to the uninterrupted one, the checkpoint
-    loads on the CPU, the first epoch agrees with the CPU's, and predict/streaming run on the device."""
+def test_training_resuming_and_streaming_on_cuda(setting, tmp_path, monkeypatch):
+    """On the GPU: training runs there, an interrupted run resumes to the uninterrupted one (and on the CPU),
+    the checkpoint loads on the CPU, the first epoch agrees with the CPU's (the noise comes from CPU
+    generators on any device), and predict/streaming run on the device."""
+    # full float32 convolutions, as on the CPU (cuDNN allows TF32 by default; matmul does not)
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
     data = tiny_training_data()
     config = RunConfig(setting=setting, max_epochs=2, device="auto", **TINY)
     full = train(config, data, tmp_path / "full")
@@ -40,8 +43,12 @@ def test_training_resuming_and_streaming_on_cuda(setting, tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         train(config, data, tmp_path / "cut", callbacks=[interrupt])
+    (tmp_path / "cut_cpu").mkdir()
+    (tmp_path / "cut_cpu" / CHECKPOINT_NAME).write_bytes((tmp_path / "cut" / CHECKPOINT_NAME).read_bytes())
     resumed = train(config, data, tmp_path / "cut")
     assert resumed.resumed
+    on_cpu = train(config.replace(device="cpu"), data, tmp_path / "cut_cpu")  # a GPU run finished on a CPU
+    assert on_cpu.resumed and len(on_cpu.history) == 2
     # CUDA kernels need not be bitwise deterministic
     for a, b in zip(resumed.model.parameters(), full.model.parameters(), strict=True):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
@@ -49,7 +56,7 @@ def test_training_resuming_and_streaming_on_cuda(setting, tmp_path):
     model, _, _ = load_checkpoint(tmp_path / "full" / CHECKPOINT_NAME)  # map_location: the CPU
     assert next(model.parameters()).device.type == "cpu"
     cpu = train(config.replace(device="cpu", max_epochs=1), data)
-    assert cpu.history[0]["val_loss"] == pytest.approx(full.history[0]["val_loss"], rel=0.02)
+    assert cpu.history[0]["val_loss"] == pytest.approx(full.history[0]["val_loss"], rel=1e-3)
 
     gpu_model = full.model
     test: MotionWindows = data.test.subset(torch.arange(1))

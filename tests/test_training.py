@@ -401,17 +401,32 @@ def test_recalibrating_model2_keeps_its_decoder(tmp_path):
     for model in (full_body.model, recalibrated.model, load_checkpoint(recalibrated.checkpoint_path)[0]):
         for k, v in model.decoder.state_dict().items():
             assert torch.equal(v, decoder2[k])
-    assert not torch.equal(
-        recalibrated.model.encoder.state_dict()["output.weight"],
-        model2.model.encoder.state_dict()["output.weight"],
-    )
+    initial = build_model(config4).encoder.state_dict()  # the encoder trained away from its initial weights
+    assert not torch.equal(recalibrated.model.encoder.state_dict()["output.weight"], initial["output.weight"])
     with pytest.raises(CheckpointError, match="latent_dim"):
         build_model(config0.replace(latent_dim=5))
     with pytest.raises(CheckpointError, match="frame"):
         build_model(config0.replace(frame="headset"))
-    # the teacher of matching must be a full-body encoder: model 2's own checkpoint is refused
+    # settings 3 and 4 freeze model 0's decoder (and match its encoder): model 2's own checkpoint is refused
     with pytest.raises(CheckpointError, match="setting 2"):
         train(config4.replace(decoder_checkpoint=str(model2.checkpoint_path)), data)
+    from hmdlib.training import objective_function
+
+    with pytest.raises(CheckpointError, match="setting 2"):  # the teacher's own check
+        objective_function(config4.replace(decoder_checkpoint=str(model2.checkpoint_path)))
+    # a run may not freeze the decoder of the checkpoint it is about to overwrite
+    with pytest.raises(ConfigError, match="own checkpoint"):
+        train(config0.replace(decoder_checkpoint=str(full_body.checkpoint_path)), data, tmp_path / "m0")
+
+
+def test_missing_decoder_checkpoint_is_a_clear_error(tmp_path):
+    data = tiny_training_data()
+    with pytest.raises(ConfigError, match="needs decoder_checkpoint"):
+        train(tiny(3), data)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        train(tiny(4, decoder_checkpoint=str(tmp_path / "moved.pt")), data)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        train(tiny(0, decoder_checkpoint=str(tmp_path / "moved.pt")), data)
 
 
 def test_recalibration_recipe_runs_from_the_cli(tmp_path, capsys):

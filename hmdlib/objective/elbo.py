@@ -105,11 +105,13 @@ def kl_to_standard_normal(q: Normal) -> Tensor:
 
 
 def sample_latents(q: Normal, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
-    """Reparameterised draws ``z = mu + sigma * eps``. q: batch [..., d] -> [num_samples, ..., d]"""
-    eps = torch.randn(
-        (num_samples, *q.loc.shape), generator=generator, dtype=q.loc.dtype, device=q.loc.device
-    )
-    return q.loc + q.scale * eps
+    """Reparameterised draws ``z = mu + sigma * eps``. q: batch [..., d] -> [num_samples, ..., d]
+
+    ``eps`` is drawn on the generator's device and moved to q's: with a CPU generator a run on a GPU draws
+    the same noise as on the CPU (and its generator state resumes on either)."""
+    device = generator.device if generator is not None else q.loc.device
+    eps = torch.randn((num_samples, *q.loc.shape), generator=generator, dtype=q.loc.dtype, device=device)
+    return q.loc + q.scale * eps.to(q.loc.device)
 
 
 def _summed_log_likelihood(

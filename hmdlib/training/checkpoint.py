@@ -4,7 +4,8 @@ A checkpoint is a ``torch.save`` dict (loadable with ``weights_only=True``) hold
 
 * ``format`` (:data:`CHECKPOINT_FORMAT`), ``config`` (the :class:`RunConfig` as a dict), ``config_hash``,
   ``manifest_hash`` (of the data), ``seed``, ``code_version`` (``hmdlib.__version__`` and the git commit
-  when the package lives in a git checkout), ``decoder_checkpoint_sha256`` (settings 3, 4);
+  when the package lives in a git checkout), ``decoder_checkpoint_sha256`` (of the frozen decoder's checkpoint:
+  settings 3, 4, and 0 with a ``decoder_checkpoint``);
 * ``model_state``: the best weights so far (by validation loss); ``metrics`` (of those weights),
   ``history`` (one dict per epoch), ``finished``;
 * ``resume``: what an interrupted run needs to continue bit for bit: the latest weights, the optimiser

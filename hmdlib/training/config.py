@@ -196,8 +196,9 @@ class RunConfig:
         if self.likelihood != "full_body" and self.setting not in (3, 4):
             raise bad(
                 "likelihood",
-                "only settings 3 and 4 (frozen decoder) can drop joints from the likelihood: "
-                "a trained decoder would never learn the joints left out",
+                "only settings 3 and 4 (a headset encoder on a frozen decoder) can drop joints from the "
+                "likelihood: a trained decoder would never learn the joints left out, and a full-body "
+                "encoder (setting 0) is fitted to the whole body",
             )
         if self.lr_schedule not in _LR_SCHEDULES:
             raise bad("lr_schedule", f"must be one of {_LR_SCHEDULES}")

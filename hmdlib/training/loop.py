@@ -3,7 +3,8 @@
 Determinism: the model is initialised from ``torch.Generator().manual_seed(seed)``, the training windows
 are shuffled by a generator seeded with ``seed + 1``, the reparameterisation noise comes from a generator
 seeded with ``seed + 2``, and validation uses a fresh generator seeded with ``seed + 3`` every epoch
-(common random numbers, so epochs compare without sampling noise). The global RNG is never seeded.
+(common random numbers, so epochs compare without sampling noise). The global RNG is never seeded. All
+are CPU generators, also for a run on a GPU: it draws the same noise, and its checkpoint resumes on either.
 An interrupted run, resumed from its checkpoint, reproduces the uninterrupted run exactly (on the same
 device and torch build): the checkpoint stores the latest weights, the optimiser and both generators.
 """
@@ -19,7 +20,7 @@ from typing import Any
 
 import torch
 
-from hmdlib.errors import CheckpointError
+from hmdlib.errors import CheckpointError, ConfigError
 from hmdlib.models.vae import HmdVAE, build_model
 from hmdlib.objective.elbo import elbo_terms, iwae_bound
 from hmdlib.objective.posterior_matching import posterior_matching_terms
@@ -75,7 +76,19 @@ def resolve_device(name: str = "auto") -> torch.device:
 
 
 def _decoder_sha(config: RunConfig) -> str:
-    return file_sha256(config.decoder_checkpoint) if config.has_frozen_decoder else ""
+    """SHA-256 of the frozen decoder's checkpoint ("" without one); a clear error when it is unset or missing."""
+    if not config.has_frozen_decoder:
+        return ""
+    if not config.decoder_checkpoint:
+        raise ConfigError(
+            f"setting {config.setting} needs decoder_checkpoint, the path of a trained model-0 checkpoint"
+        )
+    path = Path(config.decoder_checkpoint)
+    if not path.is_file():
+        raise CheckpointError(
+            f"decoder checkpoint {path} does not exist (decoder_checkpoint of {config.name!r})"
+        )
+    return file_sha256(path)
 
 
 ObjectiveFn = Callable[[HmdVAE, Any, "torch.Generator | None"], dict[str, torch.Tensor]]
@@ -210,13 +223,23 @@ def train(
     manifest_hash = str(data.manifest_hash)
     decoder_sha = _decoder_sha(config)
     path = Path(run_dir) / CHECKPOINT_NAME if run_dir is not None else None
+    if (
+        path is not None
+        and config.has_frozen_decoder
+        and Path(config.decoder_checkpoint).resolve() == path.resolve()
+    ):
+        raise ConfigError(
+            f"decoder_checkpoint {config.decoder_checkpoint} is this run's own checkpoint ({path}): training "
+            "would overwrite the decoder it freezes; use another run_dir"
+        )
 
     model = build_model(config).to(device)
     objective = objective_function(config, device)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
     shuffle_gen = torch.Generator().manual_seed(config.seed + 1)
-    noise_gen = torch.Generator(device=device).manual_seed(config.seed + 2)
+    # CPU generators whatever the device: the same noise on a GPU, and a state that resumes on either
+    noise_gen = torch.Generator().manual_seed(config.seed + 2)
     history: list[dict[str, float]] = []
     start_epoch, best_loss, bad_epochs = 0, float("inf"), 0
     best_state, best_metrics = _clone_state(model), {}
@@ -265,7 +288,7 @@ def train(
             model,
             data.validation,
             config,
-            torch.Generator(device=device).manual_seed(config.seed + 3),
+            torch.Generator().manual_seed(config.seed + 3),
             objective=objective,
         )
 
