@@ -58,8 +58,7 @@ class LevelKinematics(nn.Module):
         self.register_buffer("bottom", torch.tensor([[0.0, 0.0, 0.0, 1.0]]), persistent=False)
         # index_select, not advanced indexing: a third of the cost at batch 1; these two are permutations, so
         # its backward (one addition per entry) is exact on any device
-        self._has_inverse = inverse is not None
-        if self._has_inverse:
+        if self._order is not None:
             self.register_buffer("_order_index", torch.tensor(order), persistent=False)
             self.register_buffer("_inverse", torch.tensor(inverse), persistent=False)
 
@@ -100,16 +99,15 @@ class LevelKinematics(nn.Module):
             prev = out[-1]
             if kind == "slice":
                 prev = prev.narrow(-3, arg[0], arg[1])
-            elif (
-                kind == "index"
-            ):  # parents repeat here: index_select's CUDA backward would add them atomically
+            elif kind == "index":
+                # parents repeat here: index_select's CUDA backward would add them atomically
                 index = getattr(self, f"_parents{arg}")
                 prev = prev[..., index, :, :] if prev.requires_grad else prev.index_select(-3, index)
             elif prev.dim() == 3:  # "all" at batch 1: bmm reads the expanded parent without copying it
                 prev = prev.expand(local.shape[0], rows, 4)
             out.append(prev @ local)
         g = torch.cat(out, -3)
-        return g.index_select(-3, self._inverse) if self._has_inverse else g
+        return g if self._order is None else g.index_select(-3, self._inverse)
 
     def forward(self, local_rotations: Tensor, root_position: Tensor) -> Tensor:
         """local_rotations: [..., J, 3, 3]; root_position: [..., 3] (same batch) -> global [R | t] [..., J, 3, 4]"""
