@@ -13,6 +13,8 @@ dependencies:
   - pandas>=1.5
   - seaborn>=0.13
   - emcee>=3.1
+  - pyro-ppl>=1.9
+  - arviz>=0.20
   - corner>=2.2
   - tqdm>=4.65
   - jupyterlab>=4.0
