@@ -19,3 +19,10 @@ class CheckpointError(HmdError, ValueError):
 
 class GeometryError(HmdError, ValueError):
     """An argument to a geometry or skeleton function has the wrong shape or an invalid value."""
+
+
+class StreamingInputError(HmdError, ValueError):
+    """A frame given to :meth:`hmdlib.models.StreamingPredictor.step` is invalid: wrong type, shape, dtype or
+    device, NaN/inf, a position out of range or a rotation that is not orthonormal. The message names the
+    argument, the joint and the defect. Raised before any state changes: the predictor's history is as it was
+    before the call, so the stream goes on with the next frame (the invalid one is dropped)."""

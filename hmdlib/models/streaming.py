@@ -6,6 +6,16 @@ more than a core's L2 cache on most CPUs, so each step streams them from L3 or m
 path therefore packs the whole map history -> pose into few, large operators on pre-transposed weights
 (:class:`_PackedCore`) and compiles it with ``torch.jit.trace`` + ``freeze``. docs/models.md has the
 measured latencies and the model sizes that fit a 200 us budget.
+
+Invalid frames (:class:`~hmdlib.errors.StreamingInputError`): every step first checks its input, on the host
+and before any state changes (:func:`_check_frame`, 4-9 us of pure Python on the 2-core development
+machine): a tensor of an accepted shape, the model's dtype and device, finite, positions within
+:data:`POSITION_LIMIT` of the origin, rotations orthonormal with determinant +1 to within
+:data:`ROTATION_TOLERANCE`, and a ``[0, 0, 0, 1]`` bottom row. A frame that fails is rejected with an error
+naming the argument, the joint and the defect, and the history is exactly as before the call: the stream
+goes on with the next frame as if the invalid one had never arrived (the model then sees one frame of time
+missing; after a longer gap in tracking call :meth:`StreamingPredictor.reset`). Should the model itself
+raise, the step's provisional push is undone too, so a failed step never advances the history.
 """
 
 from __future__ import annotations
@@ -17,13 +27,27 @@ import torch
 import torch.nn.functional as F
 
 from hmdlib.data.preprocess import canonical_transform_from_reference
+from hmdlib.errors import ConfigError, StreamingInputError
 from hmdlib.geometry import se3
 from hmdlib.models.vae import HmdVAE
 from hmdlib.skeleton import NUM_JOINTS
 
 Tensor = torch.Tensor
 
-__all__ = ["StreamingPredictor"]
+__all__ = ["StreamingPredictor", "ROTATION_TOLERANCE", "POSITION_LIMIT"]
+
+ROTATION_TOLERANCE = 1e-3
+"""A step's rotation ``R`` (rows ``r0, r1, r2``) is accepted when ``|r0.r0 - 1|``, ``|r1.r1 - 1|``,
+``|r0.r1|`` and every entry of ``r0 x r1 - r2`` are at most this: orthonormal with ``det R = +1`` to about
+0.06 degrees of shear or 0.05 % of scale, far above float32 round-off and a renormalised quaternion's error,
+far below a corrupt frame. Applies to the entries of the ``[0, 0, 0, 1]`` bottom row of 4x4 poses too."""
+
+POSITION_LIMIT = 1e4
+"""Metres: a step's positions must lie within this of the origin in every coordinate (10 km: beyond it
+float32 positions lose millimetres, and such a value is a corrupt frame, not a tracked room)."""
+
+_INPUT_JOINTS = ("head", "left wrist", "right wrist")
+_FEATURE_SHAPES = ((3, 12), (36,))
 
 
 class StreamingPredictor:
@@ -54,98 +78,260 @@ class StreamingPredictor:
     product). Models trained in the paper's pelvis frame need the true pelvis, which a headset does not
     have, so they cannot be streamed from world coordinates (the model does not record its frame: this
     is the caller's to know). The canonical frame keeps heights, as the default preprocessing
-    (``keep_height=True``). Poses must be on the model's device and of its dtype; the predictor puts the
-    model in eval mode.
+    (``keep_height=True``). The predictor puts the model in eval mode.
+
+    Invalid frames raise :class:`~hmdlib.errors.StreamingInputError` and leave the history untouched (the
+    module docstring states the checks and the tolerances): poses must be a tensor on the model's device and
+    of its dtype (the live weights' for the eager path, the snapshot's for ``jit=True``), finite, with
+    positions within :data:`POSITION_LIMIT` and rotations within :data:`ROTATION_TOLERANCE` of orthonormal.
     """
 
     def __init__(self, model: HmdVAE, jit: bool = False, canonicalize: str | None = None):
         if model.setting == 0:
-            raise ValueError("StreamingPredictor needs a head-and-hands model (settings 1-4), got setting 0")
+            raise ConfigError("StreamingPredictor needs a head-and-hands model (settings 1-4), got setting 0")
         if canonicalize not in (None, "headset"):
-            raise ValueError(
+            raise ConfigError(
                 f"StreamingPredictor: canonicalize must be None or 'headset', got {canonicalize!r}"
             )
         self.canonicalize = canonicalize
-        self._poses: Tensor | None = (
-            None  # [2T, 3, 4, 4] raw poses, same ring layout (canonicalize="headset")
-        )
         self.model = model.eval()
         self.jit = jit
+        first = next(model.parameters())
         if jit:  # one trace: pose window -> (canonicalisation) -> features -> embedding -> packed core
             self._core = _trace(_PoseWindowCore(_PackedCore(model), canonicalize == "headset"), model)
-            first = next(model.parameters())
             self._frames = _FramePair(first.dtype, first.device)
+            self._expects: Tensor | torch.nn.Parameter = first.detach().new_empty(0)  # the snapshot's
         else:
             self._core = _StreamingCore(model)
-        self._ring: Tensor | None = None  # [1, 2T, E or 36]: frame c at c % T and c % T + T
-        self._count = 0
+            self._expects = first  # the live weights: their dtype and device follow model.to(...)
+        # the last T frames: per-frame embeddings [2T, E] (eager, model frame) or poses [2T, 3, 4, 4]
+        self._history = _History(model.encoder.history) if model.is_sequence_model else None
 
     def reset(self) -> None:
-        """Forget the history (a new stream)."""
-        self._ring = None
-        self._poses = None
-        self._count = 0
+        """Forget the history: the next step starts a new stream (its frame fills the whole window)."""
+        if self._history is not None:
+            self._history.clear()
 
     @torch.inference_mode()
     def step(self, head_and_hands: Tensor) -> Tensor:
-        """head_and_hands: [3, 4, 4] poses (head, left wrist, right wrist) or [36] features -> [22, 4, 4]"""
-        if self.canonicalize is not None and head_and_hands.shape != (3, 4, 4):
-            raise ValueError(
-                f"StreamingPredictor(canonicalize='headset'): step takes [3, 4, 4] poses, got {tuple(head_and_hands.shape)}"
-            )
+        """The body for the newest frame, from the posterior mean given the last T frames.
+
+        head_and_hands: [3, 4, 4] poses (head, left wrist, right wrist), or their features [3, 12] / [36]
+            (``[t, R row-major]`` per joint; model frame only); on the model's device, of its dtype.
+        -> [22, 4, 4] global poses (in world coordinates with ``canonicalize="headset"``)
+        Raises :class:`~hmdlib.errors.StreamingInputError` for an invalid frame, before any state changes.
+        """
+        rows = _check_frame(head_and_hands, self._expects, self.canonicalize is not None)
+        history = self._history
+        try:
+            body = self._step(head_and_hands, rows)
+        except BaseException:
+            if history is not None:
+                history.rollback()
+            raise
+        if history is not None:
+            history.commit()
+        return body
+
+    def _step(self, head_and_hands: Tensor, rows: list) -> Tensor:
+        history = self._history
         if self.jit:
             poses = head_and_hands
-            if poses.shape[-2:] != (4, 4):
+            if poses.shape != (3, 4, 4):
                 poses = se3.from_features(poses.reshape(3, 12))
-            window = self._push_pose(poses) if self.model.is_sequence_model else poses[None]
+            window = history.push(poses) if history is not None else poses[None]
             if self.canonicalize is not None:
-                return self._core(window, *self._frames(_canonical_frame(poses[0])))
+                return self._core(window, *self._frames(_canonical_frame_from_rows(rows[0])))
             return self._core(window)
         if self.canonicalize is not None:
             return self._step_headset(head_and_hands)
         x = head_and_hands
-        if x.shape[-2:] == (4, 4):
+        if x.shape == (3, 4, 4):
             x = se3.to_features(x)
         x = x.reshape(1, 36)
-        model = self.model
-        if not model.is_sequence_model:
+        if history is None:
             return self._core(x)
-        enc = model.encoder
-        T = enc.history
-        e = enc.embed_frames(x)  # [1, E]
-        if self._ring is None:
-            self._ring = e[:, None].expand(1, 2 * T, e.shape[-1]).clone()
-            self._count = 0
-        else:
-            self._count += 1
-        p = self._count % T
-        # written twice, so that the last T frames are always one contiguous slice, oldest first
-        self._ring[:, p] = e
-        self._ring[:, p + T] = e
-        return self._core(self._ring[:, p + 1 : p + 1 + T])
-
-    def _push_pose(self, poses: Tensor) -> Tensor:
-        """Append [3, 4, 4] to the pose ring; the last T frames [T, 3, 4, 4], oldest first."""
-        T = self.model.encoder.history
-        if self._poses is None:
-            self._poses = poses[None].expand(2 * T, 3, 4, 4).clone()
-            self._count = 0
-        else:
-            self._count += 1
-        p = self._count % T
-        self._poses[p] = poses
-        self._poses[p + T] = poses
-        return self._poses[p + 1 : p + 1 + T]
+        e = self.model.encoder.embed_frames(x)  # [1, E]
+        return self._core(history.push(e[0])[None])
 
     def _step_headset(self, poses: Tensor) -> Tensor:
         C = canonical_transform_from_reference(poses[0])
         model = self.model
-        if not model.is_sequence_model:
+        if self._history is None:
             return se3.inverse(C) @ self._core(se3.to_features(C @ poses).reshape(1, 36))
         T = model.encoder.history
-        history = C @ self._push_pose(poses)  # in the frame of the newest head pose
+        history = C @ self._history.push(poses)  # in the frame of the newest head pose
         e = model.encoder.embed_frames(se3.to_features(history).reshape(T, 36))  # [T, E]
         return se3.inverse(C) @ self._core(e[None])
+
+
+class _History:
+    """The last T frames of one stream as one contiguous slice, oldest first: a ring of 2T slots in which
+    frame c is written twice, at c % T and c % T + T, so the window is slots p + 1 .. p + T.
+
+    :meth:`push` is provisional: the step that pushed calls :meth:`commit` when it succeeds and
+    :meth:`rollback` when it raises, which restores the one slot pair the push overwrote (the oldest frame
+    of the previous window), so a failed step leaves the buffer and the counter bit-identical.
+    """
+
+    __slots__ = ("T", "buffer", "count", "_undo", "_first")
+
+    def __init__(self, T: int):
+        self.T = T
+        self.clear()
+
+    def clear(self) -> None:
+        self.buffer: Tensor | None = None  # [2T, ...]
+        self.count = -1  # index of the newest committed frame (-1: none yet)
+        self._undo: Tensor | None = None
+        self._first = False
+
+    def push(self, item: Tensor) -> Tensor:
+        """Write ``item`` as the newest frame (provisionally) -> the window [T, ...], oldest first."""
+        T = self.T
+        if self.buffer is None:  # the first frame fills the window (predict's padding)
+            self.buffer = item[None].expand(2 * T, *item.shape).clone()
+            self._first = True
+            return self.buffer[1 : 1 + T]
+        p = (self.count + 1) % T
+        if self._undo is None:
+            self._undo = self.buffer[p].clone()
+        else:
+            self._undo.copy_(self.buffer[p])
+        self.buffer[p] = item
+        self.buffer[p + T] = item
+        return self.buffer[p + 1 : p + 1 + T]
+
+    def commit(self) -> None:
+        self.count += 1
+        self._first = False
+
+    def rollback(self) -> None:
+        if self.buffer is None:
+            return
+        if self._first:
+            self.clear()
+            return
+        p = (self.count + 1) % self.T
+        self.buffer[p] = self._undo
+        self.buffer[p + self.T] = self._undo
+
+
+def _check_frame(x, expects: Tensor, poses_only: bool) -> list:
+    """Validate one step's input before it touches any state -> its values as nested Python lists.
+
+    ``expects``: a tensor of the model's dtype and device. Raises :class:`StreamingInputError` naming
+    ``head_and_hands``, the joint and the defect (module docstring). The fast path is one ``tolist`` and
+    pure-Python arithmetic on 48 (or 36) floats: a few microseconds, cheaper than a dozen tiny tensor ops.
+    """
+    if not isinstance(x, torch.Tensor):
+        raise StreamingInputError(
+            f"step: head_and_hands must be a torch.Tensor of [3, 4, 4] poses (head, left wrist, right wrist), "
+            f"got {type(x).__name__}"
+        )
+    shape = tuple(x.shape)
+    if shape != (3, 4, 4) and (poses_only or shape not in _FEATURE_SHAPES):
+        raise StreamingInputError(_shape_message(shape, poses_only))
+    if x.dtype != expects.dtype:
+        raise StreamingInputError(
+            f"step: head_and_hands has dtype {str(x.dtype).removeprefix('torch.')}, the model's is "
+            f"{str(expects.dtype).removeprefix('torch.')} (convert with .to({expects.dtype}))"
+        )
+    if x.device != expects.device:
+        raise StreamingInputError(
+            f"step: head_and_hands is on {x.device}, the model on {expects.device} (move it with .to(...))"
+        )
+    if shape == (3, 4, 4):
+        rows = x.tolist()
+        ok = all(_pose_ok(*pose) for pose in rows)
+    else:
+        rows = x.reshape(3, 12).tolist()
+        ok = all(_features_ok(*f) for f in rows)
+    if not ok:
+        raise StreamingInputError(_value_message(rows, shape == (3, 4, 4)))
+    return rows
+
+
+def _rotation_ok(r0, r1, r2, tol: float = ROTATION_TOLERANCE) -> bool:
+    """Rows of a 3x3 matrix: orthonormal and right-handed (r2 = r0 x r1) within ``tol``; False for NaN."""
+    a0, a1, a2 = r0
+    b0, b1, b2 = r1
+    c0, c1, c2 = r2
+    return (
+        abs(a0 * a0 + a1 * a1 + a2 * a2 - 1.0) <= tol
+        and abs(b0 * b0 + b1 * b1 + b2 * b2 - 1.0) <= tol
+        and abs(a0 * b0 + a1 * b1 + a2 * b2) <= tol
+        and abs(a1 * b2 - a2 * b1 - c0) <= tol
+        and abs(a2 * b0 - a0 * b2 - c1) <= tol
+        and abs(a0 * b1 - a1 * b0 - c2) <= tol
+    )
+
+
+def _pose_ok(row0, row1, row2, bottom) -> bool:
+    lim, tol = POSITION_LIMIT, ROTATION_TOLERANCE
+    return (
+        abs(row0[3]) <= lim
+        and abs(row1[3]) <= lim
+        and abs(row2[3]) <= lim
+        and abs(bottom[0]) <= tol
+        and abs(bottom[1]) <= tol
+        and abs(bottom[2]) <= tol
+        and abs(bottom[3] - 1.0) <= tol
+        and _rotation_ok(row0[:3], row1[:3], row2[:3])
+    )
+
+
+def _features_ok(*f) -> bool:
+    lim = POSITION_LIMIT
+    return (
+        abs(f[0]) <= lim and abs(f[1]) <= lim and abs(f[2]) <= lim and _rotation_ok(f[3:6], f[6:9], f[9:12])
+    )
+
+
+def _shape_message(shape: tuple[int, ...], poses_only: bool) -> str:
+    accepted = "[3, 4, 4] poses" + ("" if poses_only else ", or features [3, 12] or [36]")
+    got = f"step: head_and_hands must be {accepted} (head, left wrist, right wrist); got {list(shape)}"
+    if poses_only and shape in _FEATURE_SHAPES:
+        return f"{got}: with canonicalize='headset' the step takes world-frame poses, not features"
+    if len(shape) >= 1 and shape[0] == 1 and (shape[1:] in ((3, 4, 4), *_FEATURE_SHAPES) or shape == (1, 36)):
+        return f"{got}: a batch dimension; StreamingPredictor runs one stream at batch 1, drop it"
+    if shape == (3, 3, 3):
+        return f"{got}: 3x3 rotations; pass 4x4 poses [[R, t], [0, 0, 0, 1]] (positions are needed)"
+    if len(shape) == 3 and shape[1:] == (4, 4) and shape[0] < 3:
+        return f"{got}: {shape[0]} of the 3 poses; a missing hand or head (untracked frames are not accepted)"
+    return got
+
+
+def _value_message(rows: list, poses: bool) -> str:
+    """The first defect of each bad joint, e.g. ``head_and_hands[1] (left wrist): NaN or inf ...``."""
+    import numpy as np
+
+    problems = []
+    for j, values in enumerate(rows):
+        a = np.asarray(values, dtype=np.float64)
+        if poses:
+            R, t, bottom = a[:3, :3], a[:3, 3], a[3]
+        else:
+            R, t, bottom = a[3:].reshape(3, 3), a[:3], None
+        where = f"head_and_hands[{j}] ({_INPUT_JOINTS[j]})"
+        if not np.isfinite(a).all():
+            entries = [tuple(int(i) for i in k) for k in np.argwhere(~np.isfinite(a))]
+            problems.append(f"{where}: NaN or inf at entries {entries[:4]}")
+        elif np.abs(t).max() > POSITION_LIMIT:
+            problems.append(
+                f"{where}: position {t.round(3).tolist()} m is beyond POSITION_LIMIT = {POSITION_LIMIT:g} m"
+            )
+        elif bottom is not None and np.abs(bottom - [0.0, 0.0, 0.0, 1.0]).max() > ROTATION_TOLERANCE:
+            problems.append(f"{where}: bottom row {bottom.tolist()} is not [0, 0, 0, 1]")
+        elif not _rotation_ok(*R.tolist()):
+            gram = np.abs(R @ R.T - np.eye(3)).max()
+            problems.append(
+                f"{where}: not a rotation (max |R R^T - I| = {gram:.3g}, det = {np.linalg.det(R):.4g}; "
+                f"needs orthonormal with det +1 within ROTATION_TOLERANCE = {ROTATION_TOLERANCE:g})"
+            )
+    # unreachable: the checks above mirror the fast path's
+    problems = problems or ["head_and_hands: invalid values"]
+    return "step: " + "; ".join(problems) + " (the frame was rejected; the history is unchanged)"
 
 
 class _StreamingCore(torch.nn.Module):
@@ -390,7 +576,12 @@ def _canonical_frame(head: Tensor) -> list[float]:
     with ``o`` the head position at height 0. In Python floats: as two dozen tensor operators on scalars
     this cost 45 us a step at batch 1, more than the encoder's first layer.
     """
-    (_, up_x, forward_x, o_x), _, (_, up_z, forward_z, o_z), _ = head.tolist()
+    return _canonical_frame_from_rows(head.tolist())
+
+
+def _canonical_frame_from_rows(head: list) -> list[float]:
+    """:func:`_canonical_frame` from the head pose's rows as Python lists (the step has them already)."""
+    (_, up_x, forward_x, o_x), _, (_, up_z, forward_z, o_z), _ = head
     f_x, f_z = (forward_x, forward_z) if forward_x**2 + forward_z**2 >= 1e-6 else (up_x, up_z)
     n = math.hypot(f_x, f_z)
     # no heading at all (a zero rotation from lost tracking): psi = atan2(0, 0) = 0, as the reference
