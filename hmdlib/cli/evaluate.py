@@ -13,11 +13,9 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
-import os
-import tempfile
 from pathlib import Path
 
+from hmdlib.atomic_write import atomic_write_json
 from hmdlib.errors import ConfigError
 
 
@@ -83,20 +81,6 @@ def _prepare(sources, frame: str, minutes: float, data_seed: int, cache_dir, pro
     if "synthetic" in sources:
         raise ConfigError("--data: 'synthetic' cannot be mixed with real sources")
     return prepare_real(sources, frame=frame, cache_dir=cache_dir, progress=progress)
-
-
-def write_json_atomic(path: Path, payload: dict) -> None:
-    """Write ``payload`` as JSON to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2, sort_keys=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def run(args: argparse.Namespace) -> int:
@@ -176,6 +160,6 @@ def run(args: argparse.Namespace) -> int:
         "metrics": metrics,
         "per_joint": per_joint,
     }
-    write_json_atomic(output, payload)
+    atomic_write_json(output, payload)
     print(f"wrote {output}")
     return 0

@@ -6,9 +6,10 @@ with ``weights_only=True``) and ``manifest.json``. The key is the SHA-256 of eve
 files (or the generator parameters), and a fingerprint of the source code that produced them. Anything
 changes -> a new key -> a rebuild; nothing changes -> the entry is reused.
 
-Writes are atomic (temp file in the same folder + ``os.replace``), data first, manifest last: an entry is
-complete exactly when its manifest exists and names the size and SHA-256 of ``data.pt``. A truncated or
-otherwise corrupt entry is detected on load (:class:`CacheMiss` with the reason) and rebuilt by the caller.
+Writes are atomic (:mod:`hmdlib.atomic_write`: temp file in the same folder + ``os.replace``), data first,
+manifest last: an entry is complete exactly when its manifest exists and names the size and SHA-256 of
+``data.pt``. A truncated or otherwise corrupt entry is detected on load (:class:`CacheMiss` with the reason)
+and rebuilt by the caller.
 
 The cache folder is ``$HMD_CACHE_DIR`` or ``~/.cache/hmdlib``, never inside the repository by default.
 """
@@ -20,12 +21,12 @@ import importlib
 import inspect
 import json
 import os
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
 import torch
 
+from hmdlib.atomic_write import atomic_open, atomic_write_json
 from hmdlib.errors import HmdError
 
 __all__ = [
@@ -36,8 +37,6 @@ __all__ = [
     "code_fingerprint",
     "cache_key",
     "entry_dir",
-    "atomic_write_bytes",
-    "atomic_torch_save",
     "save_entry",
     "load_entry",
 ]
@@ -102,48 +101,21 @@ def entry_dir(cache_dir: str | Path | None, kind: str, key: str) -> Path:
     return Path(cache_dir or default_cache_dir()) / "prepared" / f"{kind}-{key[:20]}"
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_torch_save(obj, path: Path) -> None:
-    """``torch.save`` to a temp file in the same folder, then ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_entry(directory: Path, data: dict, manifest: dict) -> dict:
     """Write ``data`` then ``manifest`` (with the data file's size and hash added) atomically.
 
     Returns the manifest as written.
     """
     directory = Path(directory)
-    atomic_torch_save(data, directory / DATA_FILE)
+    with atomic_open(directory / DATA_FILE) as fh:
+        torch.save(data, fh)
     manifest = dict(manifest)
     manifest["data_file"] = {
         "name": DATA_FILE,
         "bytes": (directory / DATA_FILE).stat().st_size,
         "sha256": hash_file(directory / DATA_FILE),
     }
-    atomic_write_bytes(directory / MANIFEST_FILE, json.dumps(manifest, indent=1, sort_keys=True).encode())
+    atomic_write_json(directory / MANIFEST_FILE, manifest, indent=1, sort_keys=True)
     return manifest
 
 

@@ -6,7 +6,7 @@ bookkeeping (``config_hash``, ``manifest_hash``, ``run_dir``, ``checkpoint``, ``
 :func:`hmdlib.evaluation.evaluate_poses` (units in their names: ``position_error_cm``,
 ``legs_velocity_error_cm_s``, ``acceleration_cm_s2``, ``gt_acceleration_cm_s2``, ...).
 
-Both files are written atomically (temporary file in the same folder, then ``os.replace``); JSON is
+Both files are written atomically (:mod:`hmdlib.atomic_write`); JSON is
 ``{"format": ..., "columns": [...], "rows": [...]}``.
 """
 
@@ -16,12 +16,11 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from hmdlib.atomic_write import atomic_write_json, atomic_write_text
 from hmdlib.errors import ConfigError
 
 __all__ = [
@@ -63,18 +62,6 @@ def table_columns(rows: Sequence[dict[str, Any]]) -> list[str]:
     return cols
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _json_value(v: Any) -> Any:
     return None if isinstance(v, float) and not math.isfinite(v) else v
 
@@ -98,13 +85,13 @@ def write_results(
     for row in rows:
         writer.writerow({k: ("" if _json_value(v) is None else v) for k, v in row.items()})
     csv_path, json_path = Path(csv_path), Path(json_path)
-    _atomic_write_text(csv_path, buf.getvalue())
+    atomic_write_text(csv_path, buf.getvalue())
     payload = {
         "format": TABLE_FORMAT,
         "columns": cols,
         "rows": [{k: _json_value(row.get(k)) for k in cols} for row in rows],
     }
-    _atomic_write_text(json_path, json.dumps(payload, indent=1) + "\n")
+    atomic_write_json(json_path, payload, indent=1)
     return csv_path, json_path
 
 

@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
@@ -33,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hmdlib.atomic_write import atomic_write_json
 from hmdlib.errors import CheckpointError, ConfigError
 from hmdlib.training.config import PAPER_GRID, RunConfig
 
@@ -300,19 +299,6 @@ def prepare_sweep_data(config: RunConfig, cache_dir: str | Path | None = None, p
 
 
 # ---- finished runs ---------------------------------------------------------------------------------------
-def _write_json_atomic(path: Path, payload: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(payload, fh, indent=2, allow_nan=True)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 EVALUATION_MODULES = ("hmdlib.models.predict", "hmdlib.evaluation.metrics")
 """Source files whose hash a run's ``metrics.json`` records: editing them re-evaluates (not retrains) it."""
 
@@ -425,7 +411,7 @@ def execute_run(run: PlannedRun, data, start_frame: int = 0, progress: bool = Fa
     target = torch.cat([b.global_poses for b in data.test.iterate(256, shuffle=False)])
     metrics = evaluate_poses(predicted, target, fps=float(data.test.fps), start_frame=start_frame)
     row = _row(run, result, metrics, train_seconds, str(data.manifest_hash))
-    _write_json_atomic(
+    atomic_write_json(
         run.metrics_path,
         {
             "format": RESULT_FORMAT,
