@@ -1,4 +1,7 @@
-"""A small, fast BVH (Biovision Hierarchy) reader, its forward kinematics and :func:`load_bvh`.
+"""A small, fast BVH (Biovision Hierarchy) reader and its forward kinematics, in the file's own skeleton.
+
+The bottom of BVH import: :mod:`hmdlib.data.retarget` builds on it (a BVH rig onto SMPL-22), and
+:func:`hmdlib.data.bvh.load_bvh` puts the two together. Nothing here knows about SMPL.
 
 Why our own parser: the BVH libraries on PyPI either reject the per-joint position channels of the
 Bandai Namco files or build one Python object per joint and frame (seconds per clip). Here the hierarchy
@@ -33,7 +36,6 @@ __all__ = [
     "parse_bvh",
     "bvh_forward_kinematics",
     "bvh_pose_forward_kinematics",
-    "load_bvh",
 ]
 
 _AXES = {"x": 0, "y": 1, "z": 2}
@@ -321,19 +323,3 @@ def bvh_pose_forward_kinematics(
         t = skeleton.offsets[j] * scale
         R[j], p[j] = (L, t) if parent < 0 else (R[parent] @ L, p[parent] + R[parent] @ t)
     return R, p
-
-
-def load_bvh(path: str | Path, skeleton_map: str = "auto", skeleton=None, torso: str = "natural"):
-    """Import a BVH clip as a :class:`~hmdlib.data.motion.MotionSequence` on the SMPL-22 skeleton.
-
-    skeleton_map: ``"auto"`` (pick the joint map whose names fit), ``"bandai"``, ``"cmu"`` (either CMU
-    naming) or ``"cmu_3dsmax"``; see :data:`hmdlib.data.retarget.SKELETON_FAMILIES`.
-    torso: ``"natural"`` (SMPL's own spine, neck and collar shape; default) or ``"follow"`` (every chain
-    bone along the rig's), see :func:`hmdlib.data.retarget.aligned_joints`.
-    The motion is retargeted by :func:`hmdlib.data.retarget.retarget_bvh`; the root position is the
-    world pelvis position in metres with the source's heights kept (both Bandai and CMU have their floor
-    near y = 0), at the source frame rate.
-    """
-    from hmdlib.data.retarget import retarget_bvh
-
-    return retarget_bvh(parse_bvh(path), skeleton_map=skeleton_map, skeleton=skeleton, torso=torso)

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from hmdlib.data.bvh import BvhData, bvh_forward_kinematics, bvh_pose_forward_kinematics
+from hmdlib.data.bvh_parser import BvhData, bvh_forward_kinematics, bvh_pose_forward_kinematics
 from hmdlib.data.motion import MotionSequence, Provenance
 from hmdlib.errors import MotionDataError
 from hmdlib.geometry import so3
