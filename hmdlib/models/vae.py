@@ -24,6 +24,8 @@ import torch
 from torch import nn
 from torch.distributions import Normal
 
+from hmdlib.checkpoint_io import load_decoder_state
+from hmdlib.errors import ConfigError
 from hmdlib.models.blocks import init_parameters
 from hmdlib.models.decoder import DecodedPose, PoseDecoder
 from hmdlib.models.encoders import PoseEncoder, SequenceEncoder
@@ -139,11 +141,9 @@ def build_model(config, generator: torch.Generator | None = None, load_decoder: 
 
     For settings 3 and 4 with ``load_decoder=True`` the decoder is loaded from ``config.decoder_checkpoint``
     (a setting-0 checkpoint with the same decoder hyperparameters) and frozen; so is setting 0's when it names
-    a ``decoder_checkpoint`` (of any setting). Raises ConfigError when the
-    checkpoint is missing or incompatible.
+    a ``decoder_checkpoint`` (of any setting), through :func:`hmdlib.checkpoint_io.load_decoder_state`.
+    Raises ConfigError when no checkpoint is named, CheckpointError when it is missing or incompatible.
     """
-    from hmdlib.errors import ConfigError
-
     if generator is None:
         generator = torch.Generator().manual_seed(config.seed)
     common = dict(activation=config.activation, normalization=config.normalization)
@@ -180,8 +180,6 @@ def build_model(config, generator: torch.Generator | None = None, load_decoder: 
                 raise ConfigError(
                     f"setting {config.setting} needs decoder_checkpoint, the path of a trained model-0 checkpoint"
                 )
-            from hmdlib.training.checkpoint import load_decoder_state
-
             model.decoder.load_state_dict(load_decoder_state(config.decoder_checkpoint, config), strict=True)
         model.freeze_decoder()
     return model
