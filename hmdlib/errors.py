@@ -26,3 +26,12 @@ class StreamingInputError(HmdError, ValueError):
     device, NaN/inf, a position out of range or a rotation that is not orthonormal. The message names the
     argument, the joint and the defect. Raised before any state changes: the predictor's history is as it was
     before the call, so the stream goes on with the next frame (the invalid one is dropped)."""
+
+
+class ShortClipError(MotionDataError):
+    """A motion clip is shorter than the preprocessing keeps (L_test frames at ~30 Hz); the message names the
+    file and its length. ``sequence``: the clip itself, for callers that count and name what they drop."""
+
+    def __init__(self, message: str, sequence=None):
+        super().__init__(message)
+        self.sequence = sequence

@@ -36,10 +36,12 @@ from hmdlib.data.preprocess import (
     VALIDATION_FRACTION,
     check_frame,
     downsample,
+    downsample_factor,
     split_sequences,
 )
 from hmdlib.data.windows import RATE_TOLERANCE, MotionWindows
-from hmdlib.errors import ConfigError, HmdError, MotionDataError
+from hmdlib.errors import ConfigError, HmdError, MotionDataError, ShortClipError
+from hmdlib.geometry import so3
 
 __all__ = [
     "PreparedData",
@@ -51,6 +53,10 @@ __all__ = [
     "load_source",
     "REAL_DATASETS",
     "SOURCE_SUFFIXES",
+    "SOURCE_FPS_RANGE",
+    "check_source_fps",
+    "resample",
+    "short_clip_problem",
 ]
 
 logger = logging.getLogger(__name__)
@@ -67,7 +73,15 @@ _CORE_MODULES = (
     "hmdlib.geometry.se3",
 )
 _SYNTHETIC_MODULES = ("hmdlib.data.synthetic",)
-_REAL_MODULES = ("hmdlib.data.bvh", "hmdlib.data.amass", "hmdlib.data.retarget", "hmdlib.data.sources")
+# datasets itself: resample() and the clip rules decide the real data's numbers (synthetic data is 30 Hz,
+# untouched by them, and keeps its key)
+_REAL_MODULES = (
+    "hmdlib.data.bvh",
+    "hmdlib.data.amass",
+    "hmdlib.data.retarget",
+    "hmdlib.data.sources",
+    "hmdlib.data.datasets",
+)
 _VOLATILE = ("created", "log", "data_file", "cache_path")
 
 
@@ -119,6 +133,95 @@ def _content_digest(sequences: Sequence[MotionSequence]) -> str:
     return h.hexdigest()
 
 
+# -- what a usable clip is: the one place that decides (importers, load_source, prepare_sequences) ------------
+SOURCE_FPS_RANGE = (20.0, 2000.0)
+"""Source frame rates (Hz) hmdlib accepts: slower clips cannot reach ~30 Hz without inventing most frames,
+and no motion-capture system records bodies faster than 2 kHz (such a rate is a corrupt header)."""
+
+
+def check_source_fps(fps, where: str) -> float:
+    """The rule for a frame rate: a real number of Hz within :data:`SOURCE_FPS_RANGE` -> ``float(fps)``.
+
+    where: the file or sequence, for the message. Raises :class:`MotionDataError` ``"{where}: ..."``.
+    """
+    try:
+        value = float(fps)
+        ok = bool(np.isfinite(value)) and SOURCE_FPS_RANGE[0] <= value <= SOURCE_FPS_RANGE[1]
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        lo, hi = SOURCE_FPS_RANGE
+        raise MotionDataError(
+            f"{where}: frame rate (fps) must be a number of Hz in [{lo:g}, {hi:g}], got {fps!r}"
+        )
+    return value
+
+
+def resample(sequence: MotionSequence, target_fps: float = TARGET_FPS) -> MotionSequence:
+    """``sequence`` at exactly ``target_fps`` (within ``RATE_TOLERANCE``), so that every window's frame rate is
+    the one it is labelled with.
+
+    Rates that an integer ``k`` brings within 1 % of the target (30, 60, 120, 240 Hz; BVH's 30.00003) are
+    decimated, every ``k``-th frame as in the paper (:func:`hmdlib.data.preprocess.downsample`: 30 Hz data is
+    returned as it is). Any other rate (100 Hz, whose decimation gives 33.3 Hz; 50, 25, 24 Hz) is
+    **interpolated** at ``t = n / target_fps`` inside the clip: rotations by slerp between the two nearest
+    source frames (``R0 exp(w log(R0^T R1))``), the root linearly, factors from the nearest frame. Our choice:
+    decimating 100 Hz to 33.3 Hz and labelling it 30 Hz made velocities and jitter 11 % wrong.
+    Raises :class:`MotionDataError` for a frame rate outside :data:`SOURCE_FPS_RANGE`.
+    """
+    fps = check_source_fps(sequence.fps, f"{sequence.provenance.source} ({sequence.name})")
+    if _decimation(fps, target_fps) is not None:
+        return downsample(sequence, target_fps)
+    return _interpolate(sequence, float(target_fps))
+
+
+def _decimation(fps: float, target_fps: float) -> int | None:
+    """The factor ``k`` when every ``k``-th frame gives ``target_fps`` within ``RATE_TOLERANCE``, else None."""
+    k = downsample_factor(fps, target_fps)
+    return k if abs(fps / k - target_fps) <= RATE_TOLERANCE * target_fps else None
+
+
+def _interpolate(sequence: MotionSequence, target_fps: float) -> MotionSequence:
+    T, fps = sequence.num_frames, float(sequence.fps)
+    n = int(np.floor((T - 1) * target_fps / fps + 1e-9)) + 1  # output frames inside [0, (T - 1) / fps]
+    u = np.arange(n, dtype=np.float64) * (fps / target_fps)  # source frame position of each output frame
+    i0 = np.minimum(np.floor(u).astype(np.int64), max(T - 2, 0))
+    i1 = np.minimum(i0 + 1, T - 1)
+    w = torch.from_numpy(u - i0)
+    R = sequence.local_rotations.double()
+    R0, R1 = R[i0], R[i1]
+    rel = so3.log(R0.transpose(-1, -2) @ R1)  # [n, 22, 3]
+    local = R0 @ so3.exp(w[:, None, None] * rel)
+    root = sequence.root_position.double()
+    position = (1 - w)[:, None] * root[i0] + w[:, None] * root[i1]
+    nearest = np.minimum(np.rint(u).astype(np.int64), T - 1)
+    return MotionSequence(
+        name=sequence.name,
+        local_rotations=local.float().contiguous(),
+        root_position=position.float().contiguous(),
+        fps=target_fps,
+        provenance=sequence.provenance,
+        skeleton=sequence.skeleton,
+        factors={key: np.asarray(v)[nearest] for key, v in sequence.factors.items()},
+    )
+
+
+def short_clip_problem(sequence: MotionSequence, min_frames: int = TEST_LENGTH) -> str | None:
+    """The rule for a clip's length: at least ``min_frames`` (L_test = 64) frames at its (resampled) rate.
+
+    -> ``None`` when long enough, else the reason, e.g. ``"40 frames at 30 Hz (160 at 120 Hz in the source),
+    shorter than L_test = 64 frames"``; the caller names the file."""
+    if sequence.num_frames >= min_frames:
+        return None
+    source_fps = float(sequence.provenance.source_fps)
+    source_frames = round(sequence.num_frames * source_fps / float(sequence.fps))
+    origin = "" if source_fps == sequence.fps else f" (~{source_frames} at {source_fps:g} Hz in the source)"
+    return (
+        f"{sequence.num_frames} frames at {float(sequence.fps):g} Hz{origin}, shorter than L_test = {min_frames} "
+        "frames (the shortest clip the preprocessing keeps)"
+    )
+
+
 def _sequence_ids(sequences: Sequence[MotionSequence], datasets: Sequence[str]) -> list[str]:
     """Names, made unique within a dataset by appending the source where they clash."""
     seen: dict[tuple[str, str], int] = {}
@@ -146,10 +249,13 @@ def prepare_sequences(
 ) -> PreparedData:
     """The paper's preprocessing (Sec. 5.1) of in-memory sequences, no cache.
 
-    Resample each sequence to ~``target_fps`` (integer decimation), drop those shorter than ``test_length``
-    frames, split by sequence within each dataset (``datasets``, default ``provenance.dataset``), window
-    (train/validation ``train_length``, test ``test_length``, ``stride``) in the canonical ``frame``.
-    Raises :class:`MotionDataError` when there are no sequences or none is long enough,
+    Resample each sequence to exactly ``target_fps`` (:func:`resample`: integer decimation where it
+    reaches the rate, interpolation otherwise), drop those shorter than ``test_length`` frames (each named,
+    with its length, in ``manifest["dropped"]`` and ``manifest["log"]``), split by sequence within each
+    dataset (``datasets``, default ``provenance.dataset``), window (train/validation ``train_length``, test
+    ``test_length``, ``stride``) in the canonical ``frame``.
+    Raises :class:`MotionDataError` when there are no sequences, a frame rate is outside
+    :data:`SOURCE_FPS_RANGE`, or none is long enough (naming every clip and its length),
     :class:`ConfigError` for an unknown ``frame`` or bad lengths.
     """
     check_frame(frame)
@@ -166,9 +272,9 @@ def prepare_sequences(
     if len(datasets) != len(sequences):
         raise ConfigError(f"datasets: {len(datasets)} tags for {len(sequences)} sequences")
 
-    kept, kept_datasets, records, dropped = [], [], [], []
+    kept, kept_datasets, records, dropped, log = [], [], [], [], []
     for s, d in zip(sequences, datasets, strict=True):
-        r = downsample(s, target_fps)
+        r = resample(s, target_fps)
         info = {
             "name": s.name,
             "dataset": d,
@@ -178,17 +284,24 @@ def prepare_sequences(
             "fps": float(r.fps),
             "frames": r.num_frames,
         }
-        if r.num_frames < test_length:
+        if _decimation(float(s.provenance.source_fps), target_fps) is None:
+            # interpolated (resample, here or in load_source), not decimated; only these records carry the key
+            info["downsample"] = None
+            info["resampled"] = (
+                f"interpolated {float(s.provenance.source_fps):g} -> {float(r.fps):g} Hz (slerp, linear root)"
+            )
+        problem = short_clip_problem(r, test_length)
+        if problem is not None:
             dropped.append({**info, "reason": f"shorter than L_test = {test_length} frames"})
+            log.append(f"dropped {s.provenance.source} ({s.name}): {problem}")
         else:
             kept.append(r)
             kept_datasets.append(d)
             records.append(info)
     if not kept:
-        longest = max(d["frames"] for d in dropped)
         raise MotionDataError(
-            f"prepare_sequences: all {len(sequences)} sequences are shorter than L_test = {test_length} frames "
-            f"after resampling to ~{target_fps:g} Hz (longest: {longest} frames)"
+            f"prepare_sequences: none of the {len(sequences)} sequences is long enough after resampling to "
+            f"{target_fps:g} Hz: " + "; ".join(entry.removeprefix("dropped ") for entry in log)
         )
 
     ids = _sequence_ids(kept, kept_datasets)
@@ -196,13 +309,12 @@ def prepare_sequences(
         list(zip(kept_datasets, ids, strict=True)), split_seed, test_fraction, validation_fraction
     )
     rates = sorted({float(r.fps) for r in kept})
-    if rates[-1] <= rates[0] * (1 + RATE_TOLERANCE):
-        fps, log = float(np.median([r.fps for r in kept])), []
-    else:  # e.g. 100 Hz -> 33.3 Hz beside 30 Hz: integer decimation cannot match them; say so
-        fps = float(target_fps)
-        log = [
-            f"mixed frame rates after resampling ({rates[0]:g} to {rates[-1]:g} Hz); windows labelled {fps:g} Hz"
-        ]
+    if rates[-1] > rates[0] * (1 + RATE_TOLERANCE):  # resample() makes this impossible; never mislabel
+        by_rate = ", ".join(f"{r.provenance.source} ({r.name}): {r.fps:g} Hz" for r in kept)
+        raise MotionDataError(
+            f"prepare_sequences: frame rates differ after resampling, refusing to mix: {by_rate}"
+        )
+    fps = float(np.median([r.fps for r in kept]))
 
     windows = {}
     for name in SPLITS:
@@ -417,13 +529,21 @@ def discover_sources(paths: Sequence[str | Path]) -> list[Path]:
 
 
 def load_source(
-    path: str | Path, dataset: str | None = None, target_fps: float | None = TARGET_FPS
+    path: str | Path,
+    dataset: str | None = None,
+    target_fps: float | None = TARGET_FPS,
+    min_frames: int | None = TEST_LENGTH,
 ) -> MotionSequence:
     """Import one motion file (BVH via :func:`hmdlib.data.bvh.load_bvh`, ``.npz`` via
-    :func:`hmdlib.data.amass.load_amass_npz`), optionally resampled to ~``target_fps``.
+    :func:`hmdlib.data.amass.load_amass_npz`), resampled to exactly ``target_fps`` (:func:`resample`;
+    ``None``: the source rate).
 
     ``dataset`` (``"bandai"``, ``"cmu"``, ``"amass"`` or any tag) picks the BVH skeleton map and overrides
-    the provenance's dataset tag.
+    the provenance's dataset tag. ``min_frames``: the shortest clip accepted, counted at the returned rate
+    (default L_test = 64, what the preprocessing keeps; ``None``: any length).
+    Raises :class:`MotionDataError` naming the file for anything the importer rejects or a frame rate outside
+    :data:`SOURCE_FPS_RANGE`; :class:`~hmdlib.errors.ShortClipError` (a MotionDataError holding the clip)
+    for a clip shorter than ``min_frames``, with its length and rates.
     """
     path = Path(path)
     if path.suffix.lower() == ".bvh":
@@ -440,13 +560,21 @@ def load_source(
     if dataset is not None and sequence.provenance.dataset != dataset:
         p = sequence.provenance
         sequence = replace(sequence, provenance=Provenance(p.source, dataset, p.licence, p.source_fps))
-    return downsample(sequence, target_fps) if target_fps else sequence
+    check_source_fps(sequence.fps, str(path))
+    if target_fps:
+        sequence = resample(sequence, target_fps)
+    problem = None if min_frames is None else short_clip_problem(sequence, min_frames)
+    if problem is not None:
+        raise ShortClipError(f"{path}: {problem}", sequence)
+    return sequence
 
 
 def _load_worker(args) -> tuple[str, MotionSequence | None, str | None]:
     path, dataset = args
     try:
         return str(path), load_source(path, dataset), None
+    except ShortClipError as exc:  # kept: prepare_sequences counts it and names it among the dropped
+        return str(path), exc.sequence, None
     except Exception as exc:  # one bad file is reported and skipped, not fatal to the whole import
         return str(path), None, f"{type(exc).__name__}: {exc}"
 

@@ -1,13 +1,16 @@
 """Every malformed input raises MotionDataError naming the file and the problem, or is a reported skip."""
 
+import io
+
 import numpy as np
 import pytest
 import torch
 
 from hmdlib.data.amass import load_amass_npz
 from hmdlib.data.bvh import load_bvh, parse_bvh
+from hmdlib.data.datasets import load_source, prepare_real
 from hmdlib.data.sources import import_directory
-from hmdlib.errors import MotionDataError
+from hmdlib.errors import MotionDataError, ShortClipError
 from tests.data._bvh_synth import smpl_bvh, tiny_bvh_text
 from tests.data.test_amass import write_amass
 
@@ -71,14 +74,33 @@ def test_unknown_skeleton(tmp_path):
         ({"poses": None}, "missing key(s) ['poses']"),
         ({"trans": None}, "missing key(s) ['trans']"),
         ({"mocap_framerate": None}, "missing frame rate"),
-        ({"mocap_framerate": np.array(0.0)}, "must be one positive finite number"),
-        ({"mocap_framerate": np.array(-30.0)}, "must be one positive finite number"),
-        ({"mocap_framerate": np.array(np.nan)}, "must be one positive finite number"),
+        ({"mocap_framerate": np.array(0.0)}, "'mocap_framerate': frame rate (fps) must be a number of Hz"),
+        ({"mocap_framerate": np.array(-30.0)}, "'mocap_framerate': frame rate (fps) must be a number of Hz"),
+        ({"mocap_framerate": np.array(np.nan)}, "'mocap_framerate': frame rate (fps) must be a number of Hz"),
+        ({"mocap_framerate": np.array(1e9)}, "in [20, 2000], got 1000000000.0"),
+        ({"mocap_framerate": np.array(5.0)}, "in [20, 2000], got 5.0"),
+        (
+            {"mocap_framerate": np.array([120.0, 120.0])},
+            "'mocap_framerate' must be one number, got shape [2]",
+        ),
+        ({"mocap_framerate": np.array("120")}, "'mocap_framerate' must hold real numbers, got dtype <U3"),
+        ({"poses": np.full((8, 156), "0.1")}, "'poses' must hold real numbers, got dtype <U3"),
+        (
+            {"poses": np.zeros((8, 156), dtype=complex)},
+            "'poses' must hold real numbers, got dtype complex128",
+        ),
+        ({"trans": np.zeros((8, 3), dtype=bool)}, "'trans' must hold real numbers, got dtype bool"),
+        ({"trans": np.array([None] * 8, dtype=object)}, "'trans' holds Python objects (a pickled array)"),
+        (
+            {"poses": np.full((8, 156), 1e30)},
+            "axis-angle norm 1.732e+30 rad at frame 0, above MAX_ROTATION_ANGLE",
+        ),
+        ({"trans": np.full((8, 3), -1e30)}, "beyond MAX_TRANSLATION = 10000 m"),
         ({"poses": np.zeros((8, 100))}, "'poses' must have shape [T, W]"),
         ({"poses": np.zeros(156)}, "'poses' must have shape [T, W]"),
         ({"trans": np.zeros((7, 3))}, "'trans' must have shape (8, 3)"),
-        ({"poses": np.full((8, 156), np.nan)}, "NaN or inf"),
-        ({"trans": np.full((8, 3), np.inf)}, "NaN or inf"),
+        ({"poses": np.full((8, 156), np.nan)}, "NaN or inf in 'poses' (8 frames, first 0)"),
+        ({"trans": np.full((8, 3), np.inf)}, "NaN or inf in 'trans' (8 frames, first 0)"),
         ({"poses": np.zeros((0, 156)), "trans": np.zeros((0, 3))}, "no frames"),
     ],
 )
@@ -93,8 +115,72 @@ def test_bad_npz(tmp_path, overrides, message):
 def test_npz_that_is_not_a_zip(tmp_path):
     path = tmp_path / "junk.npz"
     path.write_bytes(b"PK\x03\x04 not really a zip")
-    with pytest.raises(MotionDataError, match="cannot read as .npz"):
+    with pytest.raises(MotionDataError, match="not a valid .npz: truncated or damaged zip archive"):
         load_amass_npz(path)
+
+
+def _npz_bytes(**arrays) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        # random bytes: numpy's own error advised loading the file "unsafely" with allow_pickle
+        (
+            np.random.default_rng(0).bytes(500),
+            "not a valid .npz (a .npz is a zip archive; this file starts with",
+        ),
+        (b"", "empty file (0 bytes): not a valid .npz"),
+        (b"PK", "truncated: 2 bytes"),
+        (_npz_bytes(), "empty .npz archive: it holds no arrays"),
+        (_npz_bytes(poses=np.zeros((8, 156)))[:-30], "truncated or damaged zip archive"),
+        (_npz_bytes(poses=np.zeros((8, 156)))[:200], "truncated or damaged zip archive"),
+        (b"\x93NUMPY\x01\x00" + b" " * 100, "a single .npy array, not a valid .npz"),
+    ],
+    ids=["random", "empty-file", "two-bytes", "empty-archive", "cut-end", "cut-middle", "npy"],
+)
+def test_npz_that_is_not_a_valid_archive_is_named_as_such(tmp_path, content, message):
+    path = tmp_path / "bad.npz"
+    path.write_bytes(content)
+    with pytest.raises(MotionDataError) as err:
+        load_amass_npz(path)
+    assert str(err.value).startswith(f"{path}: ") and message in str(err.value)
+    assert "allow_pickle" not in str(err.value) and "unsafe" not in str(err.value)
+
+
+def test_npz_damaged_inside_names_the_key(tmp_path):
+    """A flipped byte in a member's data fails its zip CRC: the error names the member's key."""
+    raw = bytearray(
+        _npz_bytes(poses=np.zeros((8, 156)), trans=np.zeros((8, 3)), mocap_framerate=np.array(30.0))
+    )
+    raw[raw.index(b"poses.npy") + 300] ^= 0xFF  # inside the poses array
+    path = tmp_path / "flipped.npz"
+    path.write_bytes(bytes(raw))
+    with pytest.raises(
+        MotionDataError, match=r"'poses': damaged or truncated data in the archive \(BadZipFile"
+    ):
+        load_amass_npz(path)
+
+
+def test_unreadable_npz_paths(tmp_path):
+    with pytest.raises(MotionDataError, match="absent.npz: cannot read"):
+        load_amass_npz(tmp_path / "absent.npz")
+    (tmp_path / "folder.npz").mkdir()
+    with pytest.raises(MotionDataError, match="folder.npz: cannot read"):
+        load_amass_npz(tmp_path / "folder.npz")
+
+
+def test_damage_in_keys_that_are_not_read_is_harmless(tmp_path):
+    """NaN in the hands' poses (columns 66+) or an object array in 'gender' do not touch the body."""
+    raw = write_amass(tmp_path / "good.npz")
+    poses = raw["poses"].copy()
+    poses[:, 70] = np.nan
+    write_amass(tmp_path / "hands.npz", poses=poses, gender=np.array([None], dtype=object))
+    a, b = load_amass_npz(tmp_path / "good.npz"), load_amass_npz(tmp_path / "hands.npz")
+    assert torch.equal(a.local_rotations, b.local_rotations) and torch.equal(a.root_position, b.root_position)
 
 
 def test_directory_import_counts_and_reports_skips(tmp_path):
@@ -140,3 +226,59 @@ def test_directory_import_bad_arguments(tmp_path):
         import_directory(tmp_path, layout="weird")
     with pytest.raises(MotionDataError, match="needs layout='amass'"):
         import_directory(tmp_path, layout="flat", datasets=["KIT"])
+
+
+# -- clips shorter than the test window, frame rates: load_source and folder imports name each file ---------
+def test_load_source_names_a_clip_shorter_than_the_test_window(tmp_path):
+    write_amass(tmp_path / "short.npz", T=200, fps=120.0)  # 50 frames at 30 Hz
+    with pytest.raises(ShortClipError) as err:
+        load_source(tmp_path / "short.npz")
+    assert isinstance(err.value, MotionDataError) and err.value.sequence.num_frames == 50
+    assert str(err.value) == (
+        f"{tmp_path / 'short.npz'}: 50 frames at 30 Hz (~200 at 120 Hz in the source), shorter than "
+        "L_test = 64 frames (the shortest clip the preprocessing keeps)"
+    )
+    assert load_source(tmp_path / "short.npz", min_frames=None).num_frames == 50
+    assert load_source(tmp_path / "short.npz", min_frames=16).num_frames == 50
+    write_amass(tmp_path / "kit.npz", T=300, fps=100.0)  # KIT's rate: interpolated to exactly 30 Hz
+    seq = load_source(tmp_path / "kit.npz")
+    assert seq.fps == 30.0 and seq.num_frames == 90 and seq.provenance.source_fps == 100.0
+    assert load_source(tmp_path / "kit.npz", target_fps=None).fps == 100.0
+    write_amass(tmp_path / "slow.npz", T=300, fps=12.0)
+    with pytest.raises(MotionDataError, match=r"slow.npz: 'mocap_framerate': frame rate \(fps\) must be"):
+        load_source(tmp_path / "slow.npz")
+
+
+def test_folder_import_names_every_dropped_clip_and_keeps_rates_true(tmp_path):
+    write_amass(tmp_path / "long.npz", T=400, fps=120.0)
+    write_amass(tmp_path / "kit.npz", T=400, fps=100.0, seed=1)
+    write_amass(tmp_path / "short_a.npz", T=100, fps=120.0, seed=2)  # 25 frames at 30 Hz
+    write_amass(tmp_path / "short_b.npz", T=60, fps=30.0, seed=3)
+    (tmp_path / "junk.npz").write_bytes(b"not a zip at all")
+    data = prepare_real(tmp_path, use_cache=False)
+    m = data.manifest
+    assert sorted(r["name"] for r in m["sequences"]) == ["kit", "long"]
+    assert data.train.fps == 30.0 and {r["fps"] for r in m["sequences"]} == {30.0}
+    kit = next(r for r in m["sequences"] if r["name"] == "kit")
+    assert kit["downsample"] is None and kit["resampled"] == "interpolated 100 -> 30 Hz (slerp, linear root)"
+    assert kit["source_fps"] == 100.0 and kit["frames"] == 120
+    assert m["counts"]["amass"]["dropped_short"] == 2
+    assert sorted(d["source"] for d in m["dropped"]) == [
+        str(tmp_path / "short_a.npz"),
+        str(tmp_path / "short_b.npz"),
+    ]
+    notes = [entry for entry in m["log"] if entry.startswith("dropped ")]
+    assert notes == [
+        f"dropped {tmp_path / 'short_a.npz'} (short_a): 25 frames at 30 Hz (~100 at 120 Hz in the source), "
+        "shorter than L_test = 64 frames (the shortest clip the preprocessing keeps)",
+        f"dropped {tmp_path / 'short_b.npz'} (short_b): 60 frames at 30 Hz, shorter than L_test = 64 frames "
+        "(the shortest clip the preprocessing keeps)",
+    ]
+    assert [s["path"] for s in m["skipped"]] == [str(tmp_path / "junk.npz")]
+    assert "not a valid .npz" in m["skipped"][0]["reason"]
+    for name in ("long.npz", "kit.npz"):
+        (tmp_path / name).unlink()
+    with pytest.raises(MotionDataError) as err:  # nothing long enough: each clip named, not a count
+        prepare_real(tmp_path, use_cache=False)
+    assert f"{tmp_path / 'short_a.npz'} (short_a): 25 frames" in str(err.value)
+    assert f"{tmp_path / 'short_b.npz'} (short_b): 60 frames" in str(err.value)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hmdlib.data.datasets import prepare_sequences
+from hmdlib.data.datasets import SOURCE_FPS_RANGE, check_source_fps, prepare_sequences, resample
 from hmdlib.data.preprocess import (
     canonical_transforms,
     downsample,
@@ -218,11 +218,81 @@ def test_mixed_rates_are_resampled_and_recorded():
     assert data.train.fps == 30.0 and data.manifest["log"] == []
 
 
-def test_rates_that_decimation_cannot_match_are_logged():
-    seqs = toy_dataset([400], fps=100.0) + toy_dataset([100], dataset="b")  # 100 -> 33.3 Hz beside 30 Hz
+def test_rates_that_decimation_cannot_reach_are_interpolated_to_exactly_30_hz():
+    """Issue 11: a 100 Hz clip was decimated to 33.3 Hz and, beside 30 Hz clips, windowed as 30 Hz, so
+    velocities and jitter were 11 % off. Now it is interpolated to 30 Hz and every window's rate is true."""
+    seqs = toy_dataset([400], fps=100.0) + toy_dataset([100], dataset="b")  # 100 Hz beside 30 Hz
     data = prepare_sequences(seqs)
-    assert data.train.fps == 30.0 and "mixed frame rates" in data.manifest["log"][0]
-    nearly = toy_dataset([120], fps=30.00003) + toy_dataset(
-        [480], fps=120.0048, dataset="b"
-    )  # BVH frame times
-    assert prepare_sequences(nearly).manifest["log"] == []
+    assert data.train.fps == 30.0 and data.manifest["log"] == []
+    rec = {r["dataset"]: r for r in data.manifest["sequences"]}["toy"]
+    assert rec["fps"] == 30.0 and rec["downsample"] is None and rec["frames"] == 120  # floor(399 * 0.3) + 1
+    assert rec["resampled"] == "interpolated 100 -> 30 Hz (slerp, linear root)"
+    # the toy root walks +Z at exactly 0.8 m/s: the windows' velocity must be 0.8 m/s at their label
+    i = data.train.sequence_names.index("toy_000")
+    root = data.train.sequence_poses(i)[:, PELVIS, :3, 3].double()
+    speed = (root[1:, 2] - root[:-1, 2]) * data.train.fps
+    torch.testing.assert_close(speed, torch.full_like(speed, 0.8), atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("fps", [100.0, 50.0, 24.0, 250.0, 59.94 * 2 + 3])
+def test_resample_interpolates_the_motion_at_the_target_times(fps):
+    """Against the analytic motion: the toy sequence's axis-angle sinusoids evaluated at t = n / 30."""
+    s = toy_sequence(int(3 * fps), fps=fps, seed=2)
+    r = resample(s)
+    assert r.fps == 30.0 and r.num_frames == int(np.floor((s.num_frames - 1) * 30.0 / fps + 1e-9)) + 1
+    truth = toy_sequence(r.num_frames, fps=30.0, seed=2)  # the same functions of time, sampled at 30 Hz
+    angle = so3.geodesic_angle(r.local_rotations.double(), truth.local_rotations.double())
+    assert angle.max() < 2e-3  # radians: slerp between frames <= 1/24 s apart on slow sinusoids
+    torch.testing.assert_close(r.root_position, truth.root_position, atol=2e-3, rtol=0)
+    nearest = np.minimum(np.rint(np.arange(r.num_frames) * fps / 30.0).astype(int), s.num_frames - 1)
+    np.testing.assert_array_equal(r.factors["frame_index"], nearest)
+
+
+@pytest.mark.parametrize("fps", [30.0, 60.0, 120.0, 240.0, 30.00003, 120.0048])
+def test_resample_decimates_where_an_integer_factor_reaches_30_hz(fps):
+    """Exactly the paper's decimation (bit-identical: 30 Hz data, the synthetic world, is returned as is)."""
+    s = toy_sequence(500, fps=fps)
+    r = resample(s)
+    d = downsample(s)
+    assert r.fps == d.fps and torch.equal(r.local_rotations, d.local_rotations)
+    assert torch.equal(r.root_position, d.root_position)
+    if downsample_factor(fps) == 1:
+        assert r is s
+
+
+@pytest.mark.parametrize("fps", [10.0, 19.9, 2001.0, 1e9])
+def test_frame_rates_outside_the_accepted_range_are_refused(fps):
+    lo, hi = SOURCE_FPS_RANGE
+    assert (lo, hi) == (20.0, 2000.0)
+    with pytest.raises(
+        MotionDataError, match=r"memory/toy \(toy\): frame rate \(fps\) must be a number of Hz"
+    ):
+        prepare_sequences([toy_sequence(400, fps=fps)])
+    with pytest.raises(MotionDataError, match="clip.bvh: frame rate"):
+        check_source_fps(fps, "clip.bvh")
+
+
+def test_mixed_rates_after_resampling_are_refused_not_mislabelled(monkeypatch):
+    """resample() makes it impossible; should it ever happen, the windows are not labelled with a wrong rate."""
+    import hmdlib.data.datasets as datasets
+
+    monkeypatch.setattr(datasets, "resample", lambda s, target_fps: s)  # as before: 100 Hz stays 100 Hz
+    seqs = toy_dataset([400], fps=100.0) + toy_dataset([100], dataset="b")
+    with pytest.raises(MotionDataError, match=r"refusing to mix: memory/toy_000 \(toy_000\): 100 Hz"):
+        prepare_sequences(seqs)
+
+
+def test_every_dropped_clip_is_named_with_its_length():
+    seqs = toy_dataset([100, 40], fps=30.0) + toy_dataset([200], fps=120.0, dataset="b")
+    data = prepare_sequences(seqs)
+    assert [d["name"] for d in data.manifest["dropped"]] == ["toy_001", "b_000"]
+    assert data.manifest["log"] == [
+        "dropped memory/toy_001 (toy_001): 40 frames at 30 Hz, shorter than L_test = 64 frames (the shortest "
+        "clip the preprocessing keeps)",
+        "dropped memory/b_000 (b_000): 50 frames at 30 Hz (~200 at 120 Hz in the source), shorter than L_test "
+        "= 64 frames (the shortest clip the preprocessing keeps)",
+    ]
+    with pytest.raises(MotionDataError) as err:  # none long enough: every clip named, not just a count
+        prepare_sequences(seqs[1:])
+    assert "memory/toy_001 (toy_001): 40 frames at 30 Hz" in str(err.value)
+    assert "memory/b_000 (b_000): 50 frames at 30 Hz (~200 at 120 Hz in the source)" in str(err.value)
