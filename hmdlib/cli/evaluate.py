@@ -16,15 +16,13 @@ import datetime
 from pathlib import Path
 
 from hmdlib.atomic_write import atomic_write_json
+from hmdlib.cli.options import add_cache_dir_option, add_start_frame_option, add_subcommand
 from hmdlib.errors import ConfigError
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "evaluate",
-        help="evaluate a checkpoint or a baseline on the test split",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    p = add_subcommand(
+        subparsers, "evaluate", "evaluate a checkpoint or a baseline on the test split", __doc__
     )
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--checkpoint", type=Path, help="a checkpoint written by `hmd train`")
@@ -54,21 +52,14 @@ def add_parser(subparsers) -> None:
     p.add_argument("--history", type=int, default=1, help="baselines knn/mlp: frames of history (1 or 16)")
     p.add_argument("--k", type=int, default=8, help="baseline knn: neighbours (default 8)")
     p.add_argument("--max-epochs", type=int, default=60, help="baseline mlp: epoch limit (early stopping)")
-    p.add_argument(
-        "--start-frame",
-        type=int,
-        default=0,
-        help="leave the first frames of each test window out (default 0)",
-    )
+    add_start_frame_option(p)
     p.add_argument(
         "--label", default=None, help="name of this result (default: from the checkpoint/baseline)"
     )
     p.add_argument(
         "--output", type=Path, default=None, help="JSON file (default: runs/evaluation/<label>.json)"
     )
-    p.add_argument(
-        "--cache-dir", type=Path, default=None, help="data cache (default: $HMD_CACHE_DIR or ~/.cache/hmdlib)"
-    )
+    add_cache_dir_option(p)
     p.add_argument("--progress", action="store_true", help="show progress bars on stderr")
     p.set_defaults(func=run)
 

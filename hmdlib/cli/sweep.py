@@ -16,6 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from hmdlib.cli.options import add_cache_dir_option, add_set_option, add_start_frame_option, add_subcommand
 from hmdlib.errors import ConfigError
 
 
@@ -33,11 +34,11 @@ def _list(kind: type, name: str):
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
+    p = add_subcommand(
+        subparsers,
         "sweep",
-        help="run the paper's hyper-parameter grid (or a subset) and write the results table",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        "run the paper's hyper-parameter grid (or a subset) and write the results table",
+        __doc__,
     )
     p.add_argument(
         "--preset",
@@ -46,14 +47,7 @@ def add_parser(subparsers) -> None:
         help="grid and base config (default: reduced; see docs/sweep.md)",
     )
     p.add_argument("--config", type=Path, default=None, help="TOML base config instead of the preset's")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a base-config field (TOML value syntax); repeatable",
-    )
+    add_set_option(p, "a base-config field")
     p.add_argument(
         "--models", type=_list(int, "--models"), default=None, help="e.g. 1,2 (default: the preset's)"
     )
@@ -71,16 +65,9 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker (default 1)")
-    p.add_argument(
-        "--start-frame",
-        type=int,
-        default=0,
-        help="leave the first frames of each test window out (default 0)",
-    )
+    add_start_frame_option(p)
     p.add_argument("--out", type=Path, default=None, help="sweep folder (default: runs/sweep-<preset>)")
-    p.add_argument(
-        "--cache-dir", type=Path, default=None, help="data cache (default: $HMD_CACHE_DIR or ~/.cache/hmdlib)"
-    )
+    add_cache_dir_option(p)
     p.add_argument("--dry-run", action="store_true", help="list the planned runs and exit")
     p.add_argument("--progress", action="store_true", help="a progress bar over the runs on stderr")
     p.set_defaults(func=run)

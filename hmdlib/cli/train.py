@@ -13,33 +13,20 @@ import json
 import sys
 from pathlib import Path
 
+from hmdlib.cli.options import add_cache_dir_option, add_set_option, add_subcommand
 from hmdlib.errors import ConfigError
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "train",
-        help="train a model (settings 0-4 of the paper)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = add_subcommand(subparsers, "train", "train a model (settings 0-4 of the paper)", __doc__)
     p.add_argument(
         "--config", type=Path, default=None, help="TOML file of RunConfig fields (default: the defaults)"
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field (TOML value syntax); repeatable",
-    )
+    add_set_option(p)
     p.add_argument(
         "--run-dir", type=Path, default=None, help="where the checkpoint goes (default: runs/<name>)"
     )
-    p.add_argument(
-        "--cache-dir", type=Path, default=None, help="data cache (default: $HMD_CACHE_DIR or ~/.cache/hmdlib)"
-    )
+    add_cache_dir_option(p)
     p.add_argument("--restart", action="store_true", help="ignore and overwrite an existing checkpoint")
     p.add_argument("--progress", action="store_true", help="show tqdm progress bars on stderr")
     p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")

@@ -1,0 +1,42 @@
+"""Argument blocks that several ``hmd`` subcommands share, written once (not a subcommand itself)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_subcommand(subparsers, name: str, help: str, doc: str | None) -> argparse.ArgumentParser:
+    """The sub-parser ``hmd <name>``, whose ``--help`` shows the module docstring ``doc`` as written."""
+    return subparsers.add_parser(
+        name, help=help, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+
+
+def add_set_option(parser: argparse.ArgumentParser, what: str = "a config field") -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``args.overrides``: RunConfig fields in TOML value syntax."""
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"override {what} (TOML value syntax); repeatable",
+    )
+
+
+def add_cache_dir_option(parser: argparse.ArgumentParser) -> None:
+    """``--cache-dir``: the prepared-data cache (``None``: ``$HMD_CACHE_DIR`` or ``~/.cache/hmdlib``)."""
+    parser.add_argument(
+        "--cache-dir", type=Path, default=None, help="data cache (default: $HMD_CACHE_DIR or ~/.cache/hmdlib)"
+    )
+
+
+def add_start_frame_option(parser: argparse.ArgumentParser) -> None:
+    """``--start-frame``: the first frames of each test window that the metrics leave out."""
+    parser.add_argument(
+        "--start-frame",
+        type=int,
+        default=0,
+        help="leave the first frames of each test window out (default 0)",
+    )
