@@ -51,6 +51,26 @@ _LIKELIHOODS = ("full_body", "head_and_hands")
 _OBJECTIVES = ("elbo", "posterior_matching", "matched_variance")
 _LR_SCHEDULES = ("constant", "cosine")
 
+# what _validate checks field by field: the allowed values of the fields with a fixed set of choices, and
+# lower bounds ((fields, ">=" or ">", bound), in the order they are checked)
+_CHOICES = {
+    "setting": sorted(SETTINGS),
+    "likelihood": _LIKELIHOODS,
+    "lr_schedule": _LR_SCHEDULES,
+    "objective": _OBJECTIVES,
+    "activation": _ACTIVATIONS,
+    "normalization": _NORMALIZATIONS,
+    "frame": _FRAMES,
+    "data_source": _SOURCES,
+}
+_BOUNDS = (
+    (("latent_dim", "hidden_dim", "sequence_channels", "batch_size", "num_samples", "frame_step"), ">=", 1),
+    (("num_blocks", "max_epochs", "patience"), ">=", 0),
+    (("history",), ">=", 2),
+    (("lr", "sigma_translation", "sigma_rotation", "data_minutes"), ">", 0),
+    (("beta", "weight_decay", "grad_clip_norm"), ">=", 0),
+)
+
 # fields that change where/how a run executes, not what it computes
 RUNTIME_FIELDS = ("device",)
 
@@ -162,31 +182,14 @@ class RunConfig:
                 isinstance(value, (tuple, list)) and all(isinstance(v, str) for v in value)
             ):
                 raise bad(f.name, "expected a list of strings")
-        if self.setting not in SETTINGS:
-            raise bad("setting", f"must be one of {sorted(SETTINGS)}")
-        for name in (
-            "latent_dim",
-            "hidden_dim",
-            "sequence_channels",
-            "batch_size",
-            "num_samples",
-            "frame_step",
-        ):
-            if getattr(self, name) < 1:
-                raise bad(name, "must be >= 1")
-        for name in ("num_blocks", "max_epochs", "patience"):
-            if getattr(self, name) < 0:
-                raise bad(name, "must be >= 0")
-        if self.history < 2:
-            raise bad("history", "must be >= 2")
-        for name in ("lr", "sigma_translation", "sigma_rotation", "data_minutes"):
-            if getattr(self, name) <= 0:
-                raise bad(name, "must be > 0")
-        for name in ("beta", "weight_decay", "grad_clip_norm"):
-            if getattr(self, name) < 0:
-                raise bad(name, "must be >= 0")
-        if self.likelihood not in _LIKELIHOODS:
-            raise bad("likelihood", f"must be one of {_LIKELIHOODS}")
+        for name, choices in _CHOICES.items():
+            if getattr(self, name) not in choices:
+                raise bad(name, f"must be one of {choices}")
+        for names, op, bound in _BOUNDS:
+            for name in names:
+                value = getattr(self, name)
+                if not (value > bound if op == ">" else value >= bound):
+                    raise bad(name, f"must be {op} {bound}")
         if self.decoder_checkpoint and self.setting in (1, 2):
             raise bad(
                 "decoder_checkpoint",
@@ -200,10 +203,6 @@ class RunConfig:
                 "likelihood: a trained decoder would never learn the joints left out, and a full-body "
                 "encoder (setting 0) is fitted to the whole body",
             )
-        if self.lr_schedule not in _LR_SCHEDULES:
-            raise bad("lr_schedule", f"must be one of {_LR_SCHEDULES}")
-        if self.objective not in _OBJECTIVES:
-            raise bad("objective", f"must be one of {_OBJECTIVES}")
         if self.objective != "elbo" and self.likelihood != "full_body":
             raise bad("likelihood", f"is a field of the ELBO; objective {self.objective!r} does not use it")
         if self.objective != "elbo" and self.setting not in (3, 4):
@@ -211,14 +210,6 @@ class RunConfig:
                 "objective",
                 "posterior matching needs model 0's encoder and decoder: settings 3 and 4 only",
             )
-        if self.activation not in _ACTIVATIONS:
-            raise bad("activation", f"must be one of {_ACTIVATIONS}")
-        if self.normalization not in _NORMALIZATIONS:
-            raise bad("normalization", f"must be one of {_NORMALIZATIONS}")
-        if self.frame not in _FRAMES:
-            raise bad("frame", f"must be one of {_FRAMES}")
-        if self.data_source not in _SOURCES:
-            raise bad("data_source", f"must be one of {_SOURCES}")
         if self.data_source == "real" and not self.data_paths:
             raise bad("data_paths", 'data_source = "real" needs at least one path')
         if not self.device.startswith(_DEVICES_PREFIX):
