@@ -1,14 +1,16 @@
-"""Inference: latent-space MCMC with emcee, MCMC diagnostics, diversity and two-sample statistics.
+"""Inference: latent-space MCMC with emcee, HMC and NUTS (Pyro), MCMC diagnostics (ArviZ), diversity and two-sample statistics.
 
 See docs/inference.md for the target, the seeding of emcee and the formulas.
 """
 
 from hmdlib.inference.diagnostics import (
+    arviz_diagnostics,
     autocorrelation_is_reliable,
     autocorrelation_time,
     effective_sample_size,
     gelman_rubin,
     split_rhat,
+    to_inference_data,
 )
 from hmdlib.inference.diversity import (
     Coverage,
@@ -27,6 +29,7 @@ from hmdlib.inference.diversity import (
     spread_by_body_part,
 )
 from hmdlib.inference.errors import InferenceInputError
+from hmdlib.inference.hmc import run_hmc
 from hmdlib.inference.latent_posterior import (
     HeadHandsLatentPosterior,
     condition_on_observed_positions,
@@ -39,6 +42,7 @@ from hmdlib.inference.mcmc import (
     initial_ball,
     initial_from_samples,
     run_emcee,
+    seed_sequence,
     seeded_random_state,
 )
 
@@ -49,6 +53,8 @@ __all__ = [
     "effective_sample_size",
     "gelman_rubin",
     "split_rhat",
+    "arviz_diagnostics",
+    "to_inference_data",
     "Coverage",
     "TwoSampleTest",
     "average_pairwise_distance",
@@ -72,5 +78,7 @@ __all__ = [
     "initial_ball",
     "initial_from_samples",
     "run_emcee",
+    "run_hmc",
+    "seed_sequence",
     "seeded_random_state",
 ]

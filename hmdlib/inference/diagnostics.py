@@ -20,9 +20,19 @@
   on ``z`` (bulk R-hat) and on the normal scores of the folded draws ``|x - median(x)|`` (tail R-hat,
   which detects chains that differ in scale). The reported value is the maximum of the two. Vehtari et
   al. recommend using the draws only when ``R-hat < 1.01``.
+
+:func:`split_rhat` and :func:`gelman_rubin` are the teaching implementation (tested against ArviZ to
+1e-10). The diagnostics to report come from ArviZ (a dependency): :func:`arviz_diagnostics` gives the
+rank-normalised R-hat, bulk and tail ESS (Geyer's initial monotone sequence on rank-normalised split
+chains) and the MCSE of the mean and the sd; :func:`to_inference_data` builds the ArviZ container for
+ArviZ's plots (``az.plot_trace``, ``az.plot_rank``, ``az.plot_energy``). Both work with arviz 0.x
+(``InferenceData``) and 1.x (``xarray.DataTree``; needs Python >= 3.12). arviz is imported on first use,
+with its once-a-day ``FutureWarning`` about 1.0 silenced (it would land on stderr, which nbval compares).
 """
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 from emcee.autocorr import integrated_time
@@ -37,6 +47,8 @@ __all__ = [
     "effective_sample_size",
     "split_rhat",
     "gelman_rubin",
+    "to_inference_data",
+    "arviz_diagnostics",
 ]
 
 
@@ -151,3 +163,65 @@ def split_rhat(chains, method: str = "rank") -> np.ndarray:
     if method != "rank":
         raise InferenceInputError(f"method must be 'rank', 'bulk', 'tail' or 'split', got {method!r}")
     return np.fmax(bulk, tail)
+
+
+def _arviz():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # arviz 0.2x: "upcoming 1.0", once a day, on stderr
+        import arviz
+
+    return arviz
+
+
+def _arviz_major() -> int:
+    return int(_arviz().__version__.split(".")[0])
+
+
+def to_inference_data(chains, sample_stats=None, var_name: str = "z", attrs=None):
+    """ArviZ data of the draws ``chains`` (C, N, d): ``InferenceData`` (arviz 0.x) or ``DataTree`` (1.x).
+
+    posterior: ``var_name`` with dims (chain, draw, latent); sample_stats: a mapping of (C, N) arrays
+    (ArviZ's names: ``lp``, ``diverging``, ``energy``, ``n_steps``, ``step_size``); attrs: stored on the
+    posterior group.
+    """
+    x = _as_chains(chains, min_steps=1)
+    az = _arviz()
+    posterior = {var_name: x}
+    stats = {k: np.asarray(v) for k, v in (sample_stats or {}).items()}
+    for k, v in stats.items():
+        if v.shape != x.shape[:2]:
+            raise InferenceInputError(f"sample_stats[{k!r}] must have shape {x.shape[:2]}, got {v.shape}")
+    dims = {var_name: ["latent"]}
+    coords = {"latent": np.arange(x.shape[-1])}
+    if _arviz_major() >= 1:
+        groups = {"posterior": posterior, **({"sample_stats": stats} if stats else {})}
+        group_attrs = {"posterior": dict(attrs)} if attrs else None
+        return az.from_dict(groups, dims=dims, coords=coords, attrs=group_attrs)
+    data = az.from_dict(posterior=posterior, sample_stats=stats or None, dims=dims, coords=coords)
+    if attrs:
+        data.posterior.attrs.update(attrs)
+    return data
+
+
+def arviz_diagnostics(chains) -> dict[str, np.ndarray]:
+    """ArviZ's convergence diagnostics of ``chains`` (C, N, d) or (C, N), each an array (d,).
+
+    ``rhat``: rank-normalised split R-hat (``max`` of bulk and folded, Vehtari et al. 2021); ``ess_bulk``,
+    ``ess_tail`` (the smaller of the 5 % and 95 % quantile ESS); ``mcse_mean``, ``mcse_sd``: Monte Carlo
+    standard errors of the posterior mean and sd.
+    """
+    x = _as_chains(chains, min_steps=4)
+    az, xr = _arviz(), __import__("xarray")
+    ds = xr.Dataset({"z": (("chain", "draw", "latent"), x)})
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # constant chains give NaN, returned as such
+        for key, fn, method in (
+            ("rhat", az.rhat, "rank"),
+            ("ess_bulk", az.ess, "bulk"),
+            ("ess_tail", az.ess, "tail"),
+            ("mcse_mean", az.mcse, "mean"),
+            ("mcse_sd", az.mcse, "sd"),
+        ):
+            out[key] = np.asarray(fn(ds, method=method)["z"].values, dtype=np.float64).reshape(x.shape[-1])
+    return out

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import logging
 import warnings
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import emcee
@@ -28,7 +28,12 @@ import numpy as np
 import torch
 from emcee.ensemble import walkers_independent
 
-from hmdlib.inference.diagnostics import autocorrelation_is_reliable, autocorrelation_time
+from hmdlib.inference.diagnostics import (
+    arviz_diagnostics,
+    autocorrelation_is_reliable,
+    autocorrelation_time,
+    to_inference_data,
+)
 from hmdlib.inference.errors import InferenceInputError
 
 Tensor = torch.Tensor
@@ -38,6 +43,7 @@ __all__ = [
     "MAPEstimate",
     "run_emcee",
     "seeded_random_state",
+    "seed_sequence",
     "initial_from_samples",
     "initial_ball",
     "find_map",
@@ -48,13 +54,26 @@ SeedLike = int | np.random.SeedSequence | np.random.Generator
 
 @dataclass(frozen=True)
 class MCMCResult:
-    """The output of :func:`run_emcee`.
+    """The output of :func:`run_emcee` and of :func:`hmdlib.inference.run_hmc` (HMC, NUTS).
 
-    chain: (num_steps, W, d), every step including burn-in; log_prob: (num_steps, W);
+    chain: (num_steps, W, d), every step including burn-in (W walkers of the ensemble, or W independent
+    chains for HMC/NUTS, whose ``burn_in`` is the warm-up); log_prob: (num_steps, W);
     samples: (n, d) = ``chain[burn_in::thin]`` flattened over walkers (step-major); samples_log_prob: (n,);
-    acceptance_fraction: (W,); autocorr_time: (d,) integrated autocorrelation time in steps of the
-    post-burn-in chain (emcee, ``tol=0``); autocorr_reliable: ``num_steps - burn_in > 50 max(tau)``;
-    effective_sample_size: (d,) ``(num_steps - burn_in) W / tau``; warnings: captured messages.
+    acceptance_fraction: (W,) (emcee's; for HMC/NUTS the fraction of kept iterations that moved);
+    autocorr_time: (d,) integrated autocorrelation time in steps of the post-burn-in chain (emcee's
+    estimator, ``tol=0``, the autocorrelation averaged over walkers or chains); autocorr_reliable:
+    ``num_steps - burn_in > 50 max(tau)``; effective_sample_size: (d,) ``(num_steps - burn_in) W / tau``;
+    warnings: captured messages.
+
+    sampler: ``"emcee"``, ``"hmc"`` or ``"nuts"``; num_log_prob_evaluations: points at which the target was
+    evaluated (all walkers or chains, burn-in included); num_gradient_evaluations: of them, those with a
+    gradient (0 for emcee); chains_independent: False for an ensemble (its walkers interact);
+    sample_stats: per-step arrays (num_steps, W), e.g. ``lp``, and for HMC/NUTS ``diverging``, ``energy``,
+    ``n_steps`` (gradient evaluations of the step), ``step_size``; adaptation: HMC/NUTS's adapted
+    ``step_size`` (W,) and ``inverse_mass_matrix`` (W, d) or (W, d, d).
+
+    ArviZ: :meth:`to_inference_data` (the post-burn-in, thinned draws, one ArviZ chain per walker or chain)
+    and :meth:`diagnostics` (rank-normalised R-hat, bulk and tail ESS, MCSE of the mean and sd).
     """
 
     chain: np.ndarray
@@ -68,6 +87,12 @@ class MCMCResult:
     burn_in: int
     thin: int
     warnings: tuple[str, ...] = ()
+    sampler: str = "emcee"
+    num_log_prob_evaluations: int = 0
+    num_gradient_evaluations: int = 0
+    chains_independent: bool = False
+    sample_stats: Mapping[str, np.ndarray] = field(default_factory=dict)
+    adaptation: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def num_steps(self) -> int:
@@ -85,12 +110,40 @@ class MCMCResult:
         """Post-burn-in chain as (W, steps, d), one row per walker: the layout of :func:`split_rhat`."""
         return np.swapaxes(self.post_burn_in(), 0, 1)
 
+    def kept_chains(self) -> np.ndarray:
+        """The draws of :attr:`samples` per walker or chain: ``chain[burn_in::thin]`` as (W, n / W, d)."""
+        return np.swapaxes(self.chain[self.burn_in :: self.thin], 0, 1)
 
-def seeded_random_state(seed: SeedLike) -> np.random.RandomState:
-    """A legacy ``RandomState`` (the type emcee's moves call) on an ``MT19937`` seeded from ``seed``.
+    def to_inference_data(self, var_name: str = "z"):
+        """The kept draws as ArviZ data (``InferenceData`` for arviz 0.x, ``xarray.DataTree`` for 1.x).
 
-    seed: int, ``SeedSequence``, or a ``numpy.random.Generator`` (one draw from it gives the entropy).
-    """
+        posterior: ``var_name`` with dims (chain, draw, latent), one ArviZ chain per walker or chain;
+        sample_stats: :attr:`sample_stats` at the same steps; attrs: the sampler and the evaluation counts.
+        """
+        kept = slice(self.burn_in, None, self.thin)
+        stats = {k: np.swapaxes(np.asarray(v)[kept], 0, 1) for k, v in self.sample_stats.items()}
+        if "lp" not in stats:
+            stats["lp"] = np.swapaxes(self.log_prob[kept], 0, 1)
+        attrs = {
+            "sampler": self.sampler,
+            "num_log_prob_evaluations": int(self.num_log_prob_evaluations),
+            "num_gradient_evaluations": int(self.num_gradient_evaluations),
+            "chains_independent": int(self.chains_independent),
+            "burn_in": int(self.burn_in),
+            "thin": int(self.thin),
+        }
+        return to_inference_data(self.kept_chains(), sample_stats=stats, var_name=var_name, attrs=attrs)
+
+    def diagnostics(self) -> dict[str, np.ndarray]:
+        """ArviZ's diagnostics of the kept draws, each (d,): ``rhat`` (rank-normalised split R-hat,
+        ``max(bulk, folded)``), ``ess_bulk``, ``ess_tail``, ``mcse_mean``, ``mcse_sd``
+        (:func:`hmdlib.inference.arviz_diagnostics`). For emcee the walkers stand in for chains (as
+        ArviZ's ``from_emcee`` does) although they are not independent."""
+        return arviz_diagnostics(self.kept_chains())
+
+
+def seed_sequence(seed: SeedLike) -> np.random.SeedSequence:
+    """A ``SeedSequence`` from an int >= 0, a ``SeedSequence``, or a numpy ``Generator`` (one draw from it)."""
     if isinstance(seed, np.random.Generator):
         seed = np.random.SeedSequence(seed.integers(0, 2**63, size=2).tolist())
     elif isinstance(seed, (bool, np.bool_)) or not isinstance(
@@ -101,7 +154,15 @@ def seeded_random_state(seed: SeedLike) -> np.random.RandomState:
         )
     elif not isinstance(seed, np.random.SeedSequence) and seed < 0:
         raise InferenceInputError(f"seed must be non-negative, got {seed}")
-    return np.random.RandomState(np.random.MT19937(seed))
+    return seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
+
+
+def seeded_random_state(seed: SeedLike) -> np.random.RandomState:
+    """A legacy ``RandomState`` (the type emcee's moves call) on an ``MT19937`` seeded from ``seed``.
+
+    seed: int, ``SeedSequence``, or a ``numpy.random.Generator`` (one draw from it gives the entropy).
+    """
+    return np.random.RandomState(np.random.MT19937(seed_sequence(seed)))
 
 
 def _install_random_state(sampler: emcee.EnsembleSampler, rng: np.random.RandomState) -> None:
@@ -112,12 +173,13 @@ def _install_random_state(sampler: emcee.EnsembleSampler, rng: np.random.RandomS
 
 
 class _LogCapture(logging.Handler):
-    def __init__(self):
+    def __init__(self, name: str = "emcee"):
         super().__init__(level=logging.DEBUG)
+        self.name = name
         self.messages: list[str] = []
 
     def emit(self, record: logging.LogRecord) -> None:
-        self.messages.append(f"emcee log {record.levelname}: {record.getMessage()}")
+        self.messages.append(f"{self.name} log {record.levelname}: {record.getMessage()}")
 
 
 def run_emcee(
@@ -137,7 +199,8 @@ def run_emcee(
     ``(d,) -> float`` otherwise; ``-inf`` marks zero density. initial: (W, d) with ``W >= 2 d`` linearly
     independent walkers. moves: passed to emcee (default: its stretch move, a = 2). seed: see
     :func:`seeded_random_state`; the same seed gives the same chain. progress: emcee's tqdm bar.
-    -> :class:`MCMCResult`.
+    vectorize: False calls ``log_prob`` once per walker (W decoder calls per step instead of 2).
+    -> :class:`MCMCResult` (``num_log_prob_evaluations`` counts the walker positions evaluated).
     """
     x0 = np.array(initial, dtype=np.float64, copy=True)
     if x0.ndim != 2:
@@ -157,7 +220,13 @@ def run_emcee(
     if burn_in >= num_steps:
         raise InferenceInputError(f"burn_in ({burn_in}) must be smaller than num_steps ({num_steps})")
 
-    sampler = emcee.EnsembleSampler(num_walkers, dim, log_prob, moves=moves, vectorize=vectorize)
+    evaluations = [0]
+
+    def counted(x):
+        evaluations[0] += len(x) if vectorize else 1
+        return log_prob(x)
+
+    sampler = emcee.EnsembleSampler(num_walkers, dim, counted, moves=moves, vectorize=vectorize)
     _install_random_state(sampler, seeded_random_state(seed))
 
     logger = logging.getLogger("emcee")
@@ -188,6 +257,9 @@ def run_emcee(
         burn_in=int(burn_in),
         thin=int(thin),
         warnings=messages,
+        sampler="emcee",
+        num_log_prob_evaluations=evaluations[0],
+        sample_stats={"lp": lp},
     )
 
 
