@@ -2,16 +2,16 @@
 
     .venv/bin/python benchmarks/bench_geometry.py [--threads 2] [--repeats 5] [--round-time 0.03]
 
-FK: :func:`hmdlib.skeleton.forward_kinematics` against :func:`forward_kinematics_naive` (one 4x4 product
-per joint) and against the tree walked by depth level (the previous implementation, kept here for the
-comparison). SO(3) log: :func:`hmdlib.geometry.so3.log` against a per-element Python loop over scipy's
+FK: :func:`hmdlib.skeleton.forward_kinematics` (the package's one FK, :class:`~hmdlib.skeleton.LevelKinematics`:
+one 3x4 product per depth level) against :func:`forward_kinematics_naive` (one 4x4 product per joint) and
+against the joint-by-joint rotation/translation walk that was the skeleton's FK until the two were merged
+(rebuilt here for the comparison, forward and forward + backward). SO(3) log: :func:`hmdlib.geometry.so3.log` against a per-element Python loop over scipy's
 ``Rotation.from_matrix(R).as_rotvec()``. float32 inputs, CPU. Each figure is the median over repeated
 rounds of ``torch.utils.benchmark.Timer.timeit``, the candidates interleaved round by round. Also the
 loss primitives with their previous implementations as references: :func:`so3.squared_geodesic_angle`
 (trace and skew part) against ``|log(A^T B)|^2`` through the quaternion, :func:`so3.rotation_6d_to_matrix`
-(written out) against :func:`roma.special_gramschmidt`, and the decoder's by-level kinematics
-(:class:`hmdlib.models.kinematics.LevelKinematics`) against :func:`forward_kinematics`, forward +
-backward, at 22 joints x batch. Total run time is about 30-40 s.
+(written out) against :func:`roma.special_gramschmidt`, forward + backward, at 22 joints x batch. Total
+run time is about 30-40 s.
 """
 
 from __future__ import annotations
@@ -32,19 +32,25 @@ from hmdlib.skeleton import Skeleton, forward_kinematics, forward_kinematics_nai
 BATCH_SIZES = (1, 256, 4096)
 
 
-def forward_kinematics_by_level(local_rotations: torch.Tensor, root_position: torch.Tensor) -> torch.Tensor:
-    """FK batched by tree depth (8 levels for SMPL-22), with 4x4 products and index gathers/scatters."""
-    skeleton = Skeleton.smpl_mean()
-    batch = local_rotations.shape[:-3]
-    offsets = skeleton.offsets.to(local_rotations).expand(*batch, -1, 3).clone()
-    offsets[..., 0, :] = root_position
-    local = se3.from_rotation_translation(local_rotations, offsets)
-    parents = torch.tensor([max(p, 0) for p in skeleton.parents])
-    out = local.clone()
-    for level in skeleton.levels[1:]:
-        idx = torch.tensor(level)
-        out[..., idx, :, :] = out[..., parents[idx], :, :] @ local[..., idx, :, :]
-    return out
+def forward_kinematics_per_joint(
+    local_rotations: torch.Tensor, root_position: torch.Tensor, skeleton: Skeleton | None = None
+) -> torch.Tensor:
+    """The previous skeleton FK: ``R_j = R_p Omega_j``, ``t_j = t_p + R_p o_j`` joint by joint on [..., 3, 3]
+    slices, the 4x4 matrices built once at the end (also the reference of benchmarks/bench_models.py)."""
+    skeleton = skeleton or Skeleton.smpl_mean()
+    offsets = skeleton.offsets.to(local_rotations)
+    rotations: list[torch.Tensor] = []
+    translations: list[torch.Tensor] = []
+    for j, p in enumerate(skeleton.parents):
+        omega = local_rotations[..., j, :, :]
+        if p < 0:
+            rotations.append(omega)
+            translations.append(root_position.to(offsets.dtype).expand(*local_rotations.shape[:-3], 3))
+        else:
+            R_p = rotations[p]
+            rotations.append(R_p @ omega)
+            translations.append(translations[p] + R_p @ offsets[j])
+    return se3.from_rotation_translation(torch.stack(rotations, -3), torch.stack(translations, -2))
 
 
 def log_naive(R: torch.Tensor) -> torch.Tensor:
@@ -92,20 +98,16 @@ def main() -> None:
         root = torch.randn(B, 3, generator=gen)
         ref = forward_kinematics_naive(R, root)
         torch.testing.assert_close(forward_kinematics(R, root), ref, atol=1e-5, rtol=0)
-        torch.testing.assert_close(forward_kinematics_by_level(R, root), ref, atol=1e-5, rtol=0)
-        fns = [forward_kinematics, forward_kinematics_naive, forward_kinematics_by_level]
-        t_lib, t_naive, t_level = _interleaved_medians(fns, (R, root), **timing)
+        torch.testing.assert_close(forward_kinematics_per_joint(R, root), ref, atol=1e-5, rtol=0)
+        fns = [forward_kinematics, forward_kinematics_naive, forward_kinematics_per_joint]
+        t_lib, t_naive, t_joint = _interleaved_medians(fns, (R, root), **timing)
         row("FK poses vs naive (4x4 per joint)", B, t_lib, t_naive)
-        row("FK poses vs by depth level", B, t_lib, t_level)
+        row("FK poses vs per joint (previous)", B, t_lib, t_joint)
     for B in BATCH_SIZES:
         Rs = so3.exp(torch.randn(B, 3, generator=gen))
         torch.testing.assert_close(so3.log(Rs).double(), log_naive(Rs), atol=1e-5, rtol=0)
         t_lib, t_ref = _interleaved_medians([so3.log, log_naive], (Rs,), **timing)
         row("SO(3) log vs scipy loop", B, t_lib, t_ref)
-
-    from hmdlib.models.kinematics import LevelKinematics
-
-    level_fk = LevelKinematics(Skeleton.smpl_mean())
 
     def backward_of(fn):
         def run(*args):
@@ -133,9 +135,9 @@ def main() -> None:
         row("6D -> R fwd+bwd vs roma", B, t_lib, t_ref)
         R = so3.exp(torch.randn(B, 22, 3, generator=gen))
         root = torch.randn(B, 3, generator=gen)
-        fns = [backward_of(level_fk), backward_of(forward_kinematics)]
+        fns = [backward_of(forward_kinematics), backward_of(forward_kinematics_per_joint)]
         t_lib, t_ref = _interleaved_medians(fns, (R, root), **timing)
-        row("decoder FK fwd+bwd vs skeleton FK", B, t_lib, t_ref)
+        row("FK fwd+bwd vs per joint (previous)", B, t_lib, t_ref)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,8 @@
    batch 256 and 1024, 2 threads: one step = objective (Eq. 7, S = 1) + backward + Adam. Three versions
    of the same model, steps interleaved so that a change in machine load hits all three:
    ``ours`` (the library), ``previous`` (the implementation before the fast paths, rebuilt here:
-   ``roma.special_gramschmidt``, joint-by-joint FK with 4x4 output, ``|log(R^T R')|^2`` through the
+   ``roma.special_gramschmidt``, joint-by-joint FK with 4x4 output (``bench_geometry.forward_kinematics_per_joint``),
+   ``|log(R^T R')|^2`` through the
    quaternion) and ``naive`` (as previous, with 4x4 FK products joint by joint and a Python loop over the
    22 joints' likelihoods).
 2. Streaming latency of model 4 (batch 1, one thread), median and p99 in microseconds, target <= 200 us
@@ -36,6 +37,7 @@ import time
 
 import roma
 import torch
+from bench_geometry import forward_kinematics_per_joint  # benchmarks/, the script's folder, is on sys.path
 
 from hmdlib.data.windows import WindowBatch
 from hmdlib.geometry import so3
@@ -68,7 +70,7 @@ class PreviousDecoder(torch.nn.Module):
     def __init__(self, decoder, naive: bool):
         super().__init__()
         self.inner = decoder
-        self.fk = forward_kinematics_naive if naive else forward_kinematics
+        self.fk = forward_kinematics_naive if naive else forward_kinematics_per_joint
 
     @property
     def latent_dim(self):

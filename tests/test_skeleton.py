@@ -1,4 +1,5 @@
-"""SMPL-22 skeleton and forward kinematics."""
+"""SMPL-22 skeleton and the package's one forward kinematics (LevelKinematics, forward_kinematics), against
+the naive 4x4-product-per-joint reference."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from hmdlib.skeleton import (
     PARENTS,
     REST_JOINTS,
     UPPER_BODY,
+    LevelKinematics,
     Skeleton,
     forward_kinematics,
     forward_kinematics_naive,
@@ -123,6 +125,56 @@ def test_gradients_flow_through_fk():
     head = f(phi, root)[:, 15].sum()
     (g_phi,) = torch.autograd.grad(head, phi)
     assert torch.all(g_phi[:, [1, 4, 7, 10]] == 0) and torch.all(g_phi[:, [3, 6, 9]].abs().sum(-1) > 0)
+
+
+def _bottom(blocks):
+    row = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=blocks.dtype).expand(*blocks.shape[:-2], 1, 4)
+    return torch.cat([blocks, row], -2)
+
+
+@pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
+def test_level_kinematics_blocks_and_gradients_match_naive(batch):
+    gen = torch.Generator().manual_seed(0)
+    local = so3.exp(torch.randn(*batch, 22, 3, dtype=torch.float64, generator=gen)).requires_grad_()
+    root = torch.randn(*batch, 3, dtype=torch.float64, generator=gen).requires_grad_()
+    fk = LevelKinematics(Skeleton.smpl_mean())
+    got = _bottom(fk(local, root))
+    ref = forward_kinematics_naive(local, root)
+    torch.testing.assert_close(got, ref, atol=1e-13, rtol=0)
+    torch.testing.assert_close(fk.append_bottom_row(fk(local, root)), got, atol=0, rtol=0)
+    homogeneous = fk.forward_homogeneous(fk.local_homogeneous(local, root))  # the streaming form
+    torch.testing.assert_close(homogeneous, ref, atol=1e-13, rtol=0)
+    w = torch.randn(ref.shape, dtype=torch.float64, generator=gen)
+    g_got = torch.autograd.grad((got * w).sum(), (local, root))
+    g_ref = torch.autograd.grad((ref * w).sum(), (local, root))
+    for a, b in zip(g_got, g_ref, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    assert not dict(fk.state_dict())  # non-persistent buffers only: the decoder's checkpoints are unchanged
+
+
+def test_fk_on_a_tree_not_sorted_by_depth():
+    parents = (-1, 0, 1, 0, 3, 2, 0)  # depth order 0 | 1 3 6 | 2 4 | 5: a permutation is needed
+    gen = torch.Generator().manual_seed(1)
+    skel = Skeleton(
+        torch.randn(7, 3, dtype=torch.float64, generator=gen), parents, tuple(f"j{i}" for i in range(7))
+    )
+    local = so3.exp(torch.randn(4, 7, 3, dtype=torch.float64, generator=gen))
+    root = torch.randn(4, 3, dtype=torch.float64, generator=gen)
+    ref = forward_kinematics_naive(local, root, skel)
+    torch.testing.assert_close(_bottom(LevelKinematics(skel)(local, root)), ref, atol=1e-13, rtol=0)
+    torch.testing.assert_close(forward_kinematics(local, root, skel), ref, atol=1e-13, rtol=0)
+
+
+def test_fk_keeps_skeletons_apart():
+    """forward_kinematics reuses one LevelKinematics per skeleton: two rest shapes of one tree must not mix."""
+    R, root = _random_pose((3,))
+    tall = Skeleton.from_rest_joints(REST_JOINTS * 1.2)
+    for sk in (Skeleton.smpl_mean(), tall, Skeleton.smpl_mean(), tall):
+        torch.testing.assert_close(
+            forward_kinematics(R, root, sk), forward_kinematics_naive(R, root, sk), atol=1e-12, rtol=0
+        )
+    rest = forward_kinematics(torch.eye(3, dtype=torch.float64).expand(22, 3, 3), skeleton=tall)
+    torch.testing.assert_close(se3.translation(rest), torch.as_tensor(REST_JOINTS * 1.2), atol=1e-12, rtol=0)
 
 
 @pytest.mark.real_data

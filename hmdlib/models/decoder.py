@@ -23,8 +23,8 @@ from torch import nn
 
 from hmdlib.geometry import so3
 from hmdlib.models.blocks import ResidualBlock, activation_module
-from hmdlib.models.kinematics import LevelKinematics
 from hmdlib.skeleton import NUM_JOINTS, Skeleton
+from hmdlib.skeleton.kinematics import LevelKinematics
 
 Tensor = torch.Tensor
 
@@ -92,5 +92,4 @@ class PoseDecoder(nn.Module):
     def forward(self, z: Tensor) -> DecodedPose:
         """z: [..., d] -> :class:`DecodedPose` with global poses [..., 22, 4, 4]."""
         blocks, local, root = self.rigid_transforms(z)
-        bottom = self.kinematics.bottom.expand(*blocks.shape[:-2], 1, 4)
-        return DecodedPose(torch.cat([blocks, bottom], -2), local, root)
+        return DecodedPose(self.kinematics.append_bottom_row(blocks), local, root)

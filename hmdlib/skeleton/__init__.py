@@ -1,6 +1,11 @@
-"""The SMPL-22 skeleton and its forward kinematics."""
+"""The SMPL-22 skeleton and its forward kinematics (the package's one FK, :mod:`hmdlib.skeleton.kinematics`)."""
 
-from hmdlib.skeleton.kinematics import forward_kinematics, forward_kinematics_naive, global_to_local_rotations
+from hmdlib.skeleton.kinematics import (
+    LevelKinematics,
+    forward_kinematics,
+    forward_kinematics_naive,
+    global_to_local_rotations,
+)
 from hmdlib.skeleton.smpl22 import (
     FEET,
     HANDS,
@@ -20,6 +25,7 @@ from hmdlib.skeleton.smpl22 import (
 )
 
 __all__ = [
+    "LevelKinematics",
     "forward_kinematics",
     "forward_kinematics_naive",
     "global_to_local_rotations",

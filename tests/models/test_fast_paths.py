@@ -1,17 +1,17 @@
-"""The decoder's by-level kinematics, the objective's 3x4 fast path and the streaming ring buffer /
-packed core, each against the straightforward implementation as oracle."""
+"""The decoder's 3x4 kinematics output, the objective's 3x4 fast path and the streaming ring buffer /
+packed core, each against the straightforward implementation as oracle. The kinematics itself
+(:class:`hmdlib.skeleton.LevelKinematics`) is tested in tests/test_skeleton.py."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from hmdlib.geometry import se3_distance_terms, so3
+from hmdlib.geometry import se3_distance_terms
 from hmdlib.models import StreamingPredictor, build_model, predict
-from hmdlib.models.kinematics import LevelKinematics
 from hmdlib.objective import elbo_terms, iwae_bound
 from hmdlib.objective.elbo import _log_likelihood_from_terms
-from hmdlib.skeleton import HEAD_AND_HANDS, Skeleton, forward_kinematics
+from hmdlib.skeleton import HEAD_AND_HANDS, forward_kinematics, forward_kinematics_naive
 from hmdlib.training import RunConfig
 from tests.models._data import tiny_data
 
@@ -27,39 +27,6 @@ def data():
     return tiny_data()
 
 
-def _bottom(blocks):
-    row = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=blocks.dtype).expand(*blocks.shape[:-2], 1, 4)
-    return torch.cat([blocks, row], -2)
-
-
-@pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
-def test_level_kinematics_matches_skeleton_fk(batch):
-    gen = torch.Generator().manual_seed(0)
-    local = so3.exp(torch.randn(*batch, 22, 3, dtype=torch.float64, generator=gen)).requires_grad_()
-    root = torch.randn(*batch, 3, dtype=torch.float64, generator=gen).requires_grad_()
-    fk = LevelKinematics(Skeleton.smpl_mean())
-    got = _bottom(fk(local, root))
-    ref = forward_kinematics(local, root)
-    torch.testing.assert_close(got, ref, atol=1e-13, rtol=0)
-    w = torch.randn(ref.shape, dtype=torch.float64, generator=gen)
-    g_got = torch.autograd.grad((got * w).sum(), (local, root))
-    g_ref = torch.autograd.grad((ref * w).sum(), (local, root))
-    for a, b in zip(g_got, g_ref, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
-
-
-def test_level_kinematics_on_a_tree_not_sorted_by_depth():
-    parents = (-1, 0, 1, 0, 3, 2, 0)  # depth order 0 | 1 3 6 | 2 4 | 5: a permutation is needed
-    gen = torch.Generator().manual_seed(1)
-    skel = Skeleton(
-        torch.randn(7, 3, dtype=torch.float64, generator=gen), parents, tuple(f"j{i}" for i in range(7))
-    )
-    local = so3.exp(torch.randn(4, 7, 3, dtype=torch.float64, generator=gen))
-    root = torch.randn(4, 3, dtype=torch.float64, generator=gen)
-    got = _bottom(LevelKinematics(skel)(local, root))
-    torch.testing.assert_close(got, forward_kinematics(local, root, skel), atol=1e-13, rtol=0)
-
-
 def test_decoder_state_dict_and_outputs_consistent():
     model = build_model(tiny_config(1))
     assert not any("kinematics" in k for k in model.state_dict())  # checkpoints unchanged
@@ -67,7 +34,8 @@ def test_decoder_state_dict_and_outputs_consistent():
     out = model.decoder(z)
     blocks, local, root = model.decoder.rigid_transforms(z)
     torch.testing.assert_close(out.global_poses[..., :3, :], blocks, atol=0, rtol=0)
-    torch.testing.assert_close(out.global_poses, forward_kinematics(local, root), atol=1e-6, rtol=0)
+    torch.testing.assert_close(out.global_poses, forward_kinematics(local, root), atol=0, rtol=0)  # one FK
+    torch.testing.assert_close(out.global_poses, forward_kinematics_naive(local, root), atol=1e-6, rtol=0)
 
 
 class _Generic(torch.nn.Module):
