@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hmdlib.data.bvh_parser import (
+from hmdlib.data import bvh_parser
+from hmdlib.data.bvh_parser import (  # noqa: F401 (re-exported: the parser's __all__ is part of ours)
     BvhData,
     BvhSkeleton,
     bvh_forward_kinematics,
@@ -20,14 +21,7 @@ from hmdlib.data.bvh_parser import (
 from hmdlib.data.motion import MotionSequence
 from hmdlib.data.retarget import retarget_bvh
 
-__all__ = [
-    "BvhSkeleton",
-    "BvhData",
-    "parse_bvh",
-    "bvh_forward_kinematics",
-    "bvh_pose_forward_kinematics",
-    "load_bvh",
-]
+__all__ = [*bvh_parser.__all__, "load_bvh"]
 
 
 def load_bvh(
