@@ -209,3 +209,20 @@ def test_cli_evaluates_a_baseline_and_writes_json(tmp_path, capsys):
     assert payload["metrics"]["mpjpe_cm"] > 0 and payload["data"]["window_length"] == 64
     assert len(payload["per_joint"]["position_cm"]) == 22
     assert not list(tmp_path.glob(".result.json.*"))  # no temporary file left behind
+
+
+@pytest.mark.parametrize("name", ["mean", "knn", "mlp"])
+def test_a_fitted_baseline_saves_and_loads_with_the_same_predictions(name, tmp_path):
+    from hmdlib.data import prepare_synthetic
+    from hmdlib.evaluation import baseline_from_state, build_baseline
+
+    data = prepare_synthetic(minutes=2, seed=0, cache_dir=tmp_path)
+    kwargs = {"mlp": {"width": 16, "depth": 1, "max_epochs": 1, "history": 4}, "knn": {"k": 2}}.get(name, {})
+    fitted = build_baseline(name, frame="pelvis", **kwargs).fit(data.train)
+    torch.save(fitted.state(), tmp_path / "baseline.pt")
+    loaded = baseline_from_state(torch.load(tmp_path / "baseline.pt", weights_only=True))
+    batch = data.test.batch(torch.arange(3))
+    assert repr(loaded) == repr(fitted)
+    assert torch.equal(loaded.predict_batch(batch), fitted.predict_batch(batch))
+    with pytest.raises(ConfigError, match="fit"):
+        build_baseline(name).state()

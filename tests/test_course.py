@@ -1,30 +1,165 @@
-"""The course models of notebooks 04 and 05: shared configs and run directories (training is covered by nbval)."""
+"""The course's shipped models: the recipe, the file format, and every shipped model against its manifest."""
+
+from __future__ import annotations
+
+import copy
+import json
 
 import pytest
+import torch
 
+from hmdlib.course import (
+    WEIGHTS_DIR,
+    CourseModelError,
+    check_shipped,
+    check_world,
+    course_runs,
+    load_course_model,
+    read_manifest,
+    shipped_names,
+    world_fingerprint,
+)
+from hmdlib.course.recipe import WORLDS, CourseRun, _export
+from hmdlib.data import prepare_synthetic
 from hmdlib.errors import ConfigError
-from hmdlib.training import CHECKPOINT_NAME, course_configs
+from hmdlib.evaluation import MLPRegressorBaseline
+from hmdlib.training import train_or_load
+
+SHIPPED = shipped_names(WEIGHTS_DIR)
 
 
-def test_course_configs_cover_the_five_settings_and_share_model0s_decoder(tmp_path):
-    configs, run_dirs = course_configs(scale=2, cache_dir=tmp_path)
-    assert sorted(configs) == [0, 1, 2, 3, 4]
-    assert [c.setting for c in configs.values()] == [0, 1, 2, 3, 4]
-    assert len(set(run_dirs.values())) == 5
-    assert all(d.parent == tmp_path / "course" and d.name.endswith("_x2") for d in run_dirs.values())
-    for s in (3, 4):
-        assert configs[s].decoder_checkpoint == str(run_dirs[0] / CHECKPOINT_NAME)
-    base, _ = course_configs(scale=1, cache_dir=tmp_path)
-    assert configs[1].max_epochs == 2 * base[1].max_epochs
-    assert configs[1].data_minutes == pytest.approx(2 * base[1].data_minutes)
+# ---- the recipe ---------------------------------------------------------------------------------------------
+def test_the_recipe_lists_every_model_a_notebook_loads():
+    runs = course_runs()
+    assert [runs[f"model{s}"].config.setting for s in range(5)] == [0, 1, 2, 3, 4]
+    assert {runs[f"model{s}"].decoder_from for s in (3, 4)} == {"model0"}
+    assert runs["model4_posterior_matching"].config.objective == "posterior_matching"
+    assert runs["model4_matched_variance"].config.objective == "matched_variance"
+    assert runs["mlp16"].kind == "mlp" and runs["mlp16"].options["history"] == 16
+    betas0 = sorted(r.config.beta for n, r in runs.items() if n.startswith("beta_model0"))
+    betas1 = sorted(r.config.beta for n, r in runs.items() if n.startswith("beta_model1"))
+    assert betas0 == [1e-4, 0.01, 0.1, 1.0, 5.0, 50.0, 500.0] and betas1 == [1e-4, 0.01, 0.1, 1.0, 5.0]
+    assert all(r.world in WORLDS for r in runs.values())
+    assert WORLDS["course"]["minutes"] >= 60  # a world big enough to learn from (issue 10)
 
 
-@pytest.mark.parametrize("scale", [0, -1, 1.5, "2"])
-def test_course_scale_must_be_a_positive_integer(scale, tmp_path):
-    with pytest.raises(ConfigError, match="scale"):
-        course_configs(scale=scale, cache_dir=tmp_path)
+def test_unknown_runs_and_config_dirs_are_clear_errors(tmp_path):
+    from hmdlib.course import train_course
 
-
-def test_missing_course_config_dir_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match="unknown"):
+        train_course(["model9"], out_dir=tmp_path, cache_dir=tmp_path)
     with pytest.raises(ConfigError, match="course configs not found"):
-        course_configs(config_dir=tmp_path / "nope", cache_dir=tmp_path)
+        course_runs(tmp_path / "nope")
+
+
+# ---- the format, on a tiny model trained here -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("course")
+    data = prepare_synthetic(minutes=3, seed=0, cache_dir=root)
+    WORLDS["tiny"] = {"minutes": 3.0, "seed": 0}
+    config = course_runs()["beta_model1_b1"].config.replace(max_epochs=1, data_minutes=3.0, name="tiny")
+    result = train_or_load(config, data, root / "run")
+    mlp = MLPRegressorBaseline(history=16, width=32, depth=1, max_epochs=1, frame="pelvis").fit(data.train)
+    out = root / "weights"
+    _export(CourseRun("tiny_vae", "tiny", config), data, out, result, 1.0)
+    _export(CourseRun("tiny_mlp", "tiny", options={}), data, out, mlp, 1.0)
+    yield data, out, result.model, mlp
+    del WORLDS["tiny"]
+
+
+def test_an_exported_model_loads_with_the_same_predictions(tiny):
+    data, out, model, mlp = tiny
+    batch = data.test.batch(torch.arange(4))
+    loaded = load_course_model("tiny_vae", data, folder=out)
+    assert torch.equal(loaded.decode(loaded.encode(batch).loc), model.decode(model.encode(batch).loc))
+    assert torch.allclose(
+        load_course_model("tiny_mlp", data, folder=out).predict_batch(batch), mlp.predict_batch(batch)
+    )
+
+
+def test_any_flipped_byte_of_the_weights_is_detected(tiny, tmp_path):
+    _, out, _, _ = tiny
+    for name in ("tiny_vae.pt", "tiny_vae.json"):
+        (tmp_path / name).write_bytes((out / name).read_bytes())
+    raw = bytearray((tmp_path / "tiny_vae.pt").read_bytes())
+    for position in (0, len(raw) // 2, len(raw) - 1):
+        flipped = bytearray(raw)
+        flipped[position] ^= 0x01
+        (tmp_path / "tiny_vae.pt").write_bytes(bytes(flipped))
+        with pytest.raises(CourseModelError, match="does not match its manifest"):
+            load_course_model("tiny_vae", folder=tmp_path)
+    (tmp_path / "tiny_vae.pt").unlink()
+    with pytest.raises(CourseModelError, match="missing"):
+        load_course_model("tiny_vae", folder=tmp_path)
+    with pytest.raises(CourseModelError, match="not shipped"):
+        load_course_model("no_such_model", folder=tmp_path)
+
+
+def test_the_world_is_matched_with_a_tolerance_never_bit_for_bit(tiny):
+    data, out, _, _ = tiny
+    expected = read_manifest("tiny_vae", out)["world"]["fingerprint"]
+    assert expected == json.loads(json.dumps(world_fingerprint(data)))
+    # last-bit differences (another CPU or BLAS regenerating the world): accepted
+    nudged = copy.deepcopy(expected)
+    for stats in nudged.values():
+        for key in ("translation_sum", "translation_abs", "rotation_abs"):
+            stats[key] *= 1 + 3e-6
+    check_world(nudged, data, "tiny")
+    # a different world: an error that says so, never a silent retrain
+    for key, factor in (("translation_abs", 1.01), ("windows", None)):
+        changed = copy.deepcopy(expected)
+        changed["test"][key] = changed["test"][key] + 1 if factor is None else changed["test"][key] * factor
+        with pytest.raises(CourseModelError, match="another world"):
+            check_world(changed, data, "tiny")
+    other = prepare_synthetic(minutes=3, seed=1, cache_dir=out.parent)
+    with pytest.raises(CourseModelError, match="another world"):
+        load_course_model("tiny_vae", other, folder=out)
+
+
+# ---- every shipped model -------------------------------------------------------------------------------------
+def test_every_run_of_the_recipe_is_shipped_within_the_size_budget():
+    assert SHIPPED == list(course_runs()), f"missing: {sorted(set(course_runs()) - set(SHIPPED))}"
+    total = sum(p.stat().st_size for p in WEIGHTS_DIR.glob("*.pt"))
+    assert total <= 25 * 2**20, f"shipped weights are {total / 2**20:.1f} MB, over the 25 MB budget"
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_a_shipped_model_reproduces_its_manifest_metrics(name):
+    manifest = read_manifest(name)
+    for key in (
+        "config" if manifest["kind"] == "vae" else "options",
+        "code_version",
+        "epochs",
+        "wall_time_s",
+    ):
+        assert key in manifest, key
+    assert check_shipped(name) <= 1e-3
+
+
+def test_shipped_manifests_meet_the_course_targets():
+    """Issue 10's targets, from the manifests that the test above recomputes."""
+    m = {n: read_manifest(n)["test_metrics"] for n in ("model2", "model4", "mlp16")}
+    for s in (2, 4):
+        assert m[f"model{s}"]["head_hands_position_error_cm"] <= 3.0
+        for key in ("position_error_cm", "legs_position_error_cm"):
+            assert m[f"model{s}"][key] <= 1.10 * m["mlp16"][key], (s, key)
+
+
+@pytest.mark.slow
+def test_the_recipe_at_a_reduced_budget_gives_models_of_the_same_kind(tmp_path):
+    """`hmd course train` end to end, every run, 1 epoch on a 3-minute world: same kinds, loadable."""
+    from hmdlib.course import train_course
+
+    out = tmp_path / "weights"
+    names = train_course(out_dir=out, cache_dir=tmp_path, max_epochs=1, world_minutes=3.0)
+    assert names == list(course_runs()) == shipped_names(out)
+    data = {w: prepare_synthetic(minutes=3.0, seed=WORLDS[w]["seed"], cache_dir=tmp_path) for w in WORLDS}
+    for name in names:
+        shipped, rehearsed = read_manifest(name), read_manifest(name, out)
+        assert rehearsed["kind"] == shipped["kind"] and rehearsed["epochs"] == 1
+        model = load_course_model(name, data[rehearsed["world"]["name"]], folder=out)
+        if rehearsed["kind"] == "vae":
+            for key in ("setting", "latent_dim", "num_blocks", "hidden_dim", "objective", "beta"):
+                assert rehearsed["config"][key] == shipped["config"][key], (name, key)
+            assert type(model).__name__ == "HmdVAE"

@@ -61,6 +61,7 @@ __all__ = [
     "JOINT_ANGLE_LIMITS_DEG",
     "generate_sequence",
     "generate_dataset",
+    "sequence_seed",
     "heel_positions",
     "HEEL_BACK",
     "mirror_angles",
@@ -786,6 +787,7 @@ def generate_sequence(
     *,
     skeleton: Skeleton | None = None,
     name: str | None = None,
+    mirror_acting_legs: bool | Sequence[int] = False,
 ) -> MotionSequence:
     """One procedural motion sequence, deterministic given ``seed``.
 
@@ -794,6 +796,9 @@ def generate_sequence(
     played in this order (cycled to fill the duration), each optionally qualified by a side,
     ``"kick:left"``, ``"wave:both"``. The random draws do not depend on the side, so e.g.
     ``["kick:left"]`` and ``["kick:right"]`` with the same seed differ only in the legs.
+    mirror_acting_legs: the same sequence with the other leg acting in every kick and leg raise (``True``) or
+    in those of the given segment indices (the ``segment`` factor); every random draw is the same: the body
+    that the headset cannot tell from this one (:mod:`hmdlib.data.synthetic_truth`).
     -> MotionSequence with T = round(duration_s * fps) frames and the factors listed in the module docstring.
     """
     if not (np.isfinite(duration_s) and duration_s > 0):
@@ -805,6 +810,11 @@ def generate_sequence(
     T = max(int(round(duration_s * fps)), 2)
     t = np.arange(T) / fps
     segs = _plan(rng, T / fps, activities)
+    if mirror_acting_legs is not False:  # after planning, so the random stream is untouched
+        chosen = range(len(segs)) if mirror_acting_legs is True else set(mirror_acting_legs)
+        for i in chosen:
+            if 0 <= i < len(segs) and segs[i].activity in (KICK, LEG_RAISE):
+                segs[i].side = 1 - segs[i].side
 
     # partition of unity: segment i fades in at its start and out at its end
     bounds = np.array([s.start for s in segs[1:]])
@@ -906,8 +916,12 @@ def generate_dataset(
         dur = min(float(rng.uniform(lo, hi)), total)
         if dur < 2.0 / fps:
             break
-        child = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
-        out.append(generate_sequence(dur, child, fps, name=f"synthetic_{seed}_{i:03d}"))
+        out.append(generate_sequence(dur, sequence_seed(seed, i), fps, name=f"synthetic_{seed}_{i:03d}"))
         total -= dur
         i += 1
     return out
+
+
+def sequence_seed(seed: int, index: int) -> int:
+    """The seed of sequence ``index`` of ``generate_dataset(seed=seed)``."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])

@@ -6,6 +6,7 @@ from hmdlib.evaluation.baselines import (
     MeanPoseBaseline,
     MLPRegressorBaseline,
     NearestNeighbourBaseline,
+    baseline_from_state,
     build_baseline,
     chordal_mean,
 )
@@ -23,6 +24,7 @@ __all__ = [
     "MeanPoseBaseline",
     "MLPRegressorBaseline",
     "NearestNeighbourBaseline",
+    "baseline_from_state",
     "build_baseline",
     "chordal_mean",
     "METRIC_DESCRIPTIONS",

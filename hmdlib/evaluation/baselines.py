@@ -54,6 +54,7 @@ __all__ = [
     "MLPRegressorBaseline",
     "BASELINES",
     "build_baseline",
+    "baseline_from_state",
     "chordal_mean",
     "history_indices",
     "headset_frame_transforms",
@@ -148,6 +149,13 @@ class Baseline:
         self.fitted = False
         self.feature_mean: Tensor | None = None
         self.feature_std: Tensor | None = None
+        self.options: dict = {
+            "history": history,
+            "canonicalize": canonicalize,
+            "max_train_samples": max_train_samples,
+            "seed": seed,
+            "frame": frame,
+        }
 
     # -- inputs -------------------------------------------------------------------------------------------
     def _frame_inputs(self, poses: Tensor, frames: Tensor) -> tuple[Tensor, Tensor]:
@@ -245,6 +253,30 @@ class Baseline:
             f"frame={self.frame!r})"
         )
 
+    # -- saving and loading -----------------------------------------------------------------------------------
+    def state(self) -> dict:
+        """A fitted baseline as plain values and tensors (``torch.save``-able, loadable with ``weights_only``).
+
+        ``{"name", "options" (constructor keywords), "rest_joints" [22, 3], "feature_mean", "feature_std",
+        "fitted" (what ``_fit`` learnt)}``; :func:`baseline_from_state` rebuilds it.
+        """
+        if not self.fitted:
+            raise ConfigError(f"{type(self).__name__}.state: call fit() first")
+        return {
+            "name": self.name,
+            "options": dict(self.options),
+            "rest_joints": self.skeleton.rest_joints.clone(),
+            "feature_mean": self.feature_mean.clone(),
+            "feature_std": self.feature_std.clone(),
+            "fitted": {k: v.clone() if isinstance(v, Tensor) else v for k, v in self._fitted_state().items()},
+        }
+
+    def _fitted_state(self) -> dict:
+        raise NotImplementedError
+
+    def _load_fitted_state(self, fitted: dict) -> None:
+        raise NotImplementedError
+
     # -- to implement -----------------------------------------------------------------------------------------
     def _fit(self, samples: _Samples, validation: _Samples | None, generator: torch.Generator) -> None:
         raise NotImplementedError
@@ -269,6 +301,14 @@ class MeanPoseBaseline(Baseline):
     def __init__(self, canonicalize: str = "frame", align_head: bool = True, **kwargs):
         super().__init__(history=1, canonicalize=canonicalize, **kwargs)
         self.align_head = align_head
+        self.options.update(align_head=align_head)
+        del self.options["history"]
+
+    def _fitted_state(self) -> dict:
+        return {"mean_local": self.mean_local, "mean_root": self.mean_root}
+
+    def _load_fitted_state(self, fitted: dict) -> None:
+        self.mean_local, self.mean_root = fitted["mean_local"], fitted["mean_root"]
 
     def _fit(self, samples, validation, generator) -> None:
         self.mean_local = chordal_mean(samples.local_rotations.double(), 0).float()
@@ -301,6 +341,13 @@ class NearestNeighbourBaseline(Baseline):
         if not (isinstance(k, int) and k >= 1):
             raise ConfigError(f"k: must be a positive integer, got {k!r}")
         self.k, self.query_chunk = k, query_chunk
+        self.options.update(k=k, query_chunk=query_chunk)
+
+    def _fitted_state(self) -> dict:
+        return {"database": self.database, "local_rotations": self.local_rotations, "root": self.root}
+
+    def _load_fitted_state(self, fitted: dict) -> None:
+        self.database, self.local_rotations, self.root = fitted["database"], fitted["local_rotations"], fitted["root"]
 
     def _fit(self, samples, validation, generator) -> None:
         if len(samples) < self.k:
@@ -378,6 +425,26 @@ class MLPRegressorBaseline(Baseline):
         self.learning_rate, self.batch_size = learning_rate, batch_size
         self.max_epochs, self.patience = max_epochs, patience
         self.history_log: list[dict[str, float]] = []
+        self.options.update(
+            width=width,
+            depth=depth,
+            loss=loss,
+            learning_rate=learning_rate,
+            batch_size=batch_size,
+            max_epochs=max_epochs,
+            patience=patience,
+        )
+
+    def _fitted_state(self) -> dict:
+        return {"network": dict(self.network.state_dict()), "inputs": int(self.network.body[0].in_features)}
+
+    def _load_fitted_state(self, fitted: dict) -> None:
+        self.network = _MLP(fitted["inputs"], self.width, self.depth, 6 * NUM_JOINTS + 3)
+        try:
+            self.network.load_state_dict(fitted["network"], strict=True)
+        except RuntimeError as exc:
+            raise ConfigError(f"MLP baseline state does not fit its options: {exc}") from None
+        self.network.eval()
 
     def _decode(self, out: Tensor) -> tuple[Tensor, Tensor]:
         local = so3.rotation_6d_to_matrix(out[:, : 6 * NUM_JOINTS].reshape(-1, NUM_JOINTS, 6))
@@ -456,6 +523,20 @@ BASELINES: dict[str, type[Baseline]] = {
     "knn": NearestNeighbourBaseline,
     "mlp": MLPRegressorBaseline,
 }
+
+
+def baseline_from_state(state: dict) -> Baseline:
+    """The fitted baseline that :meth:`Baseline.state` saved. Raises ConfigError on a malformed state."""
+    if not isinstance(state, dict) or not {"name", "options", "fitted"} <= set(state):
+        raise ConfigError("baseline state: expected a dict with 'name', 'options' and 'fitted'")
+    baseline = build_baseline(state["name"], skeleton=Skeleton(state["rest_joints"].double()), **state["options"])
+    try:
+        baseline.feature_mean, baseline.feature_std = state["feature_mean"], state["feature_std"]
+        baseline._load_fitted_state(state["fitted"])
+    except KeyError as exc:
+        raise ConfigError(f"baseline state of {state['name']!r}: missing entry {exc}") from None
+    baseline.fitted = True
+    return baseline
 
 
 def build_baseline(name: str, **kwargs) -> Baseline:

@@ -21,7 +21,7 @@ from hmdlib.skeleton import HEAD_AND_HANDS
 
 Tensor = torch.Tensor
 
-__all__ = ["frame_features", "frame_canonical_inputs", "encode_every_frame", "predict"]
+__all__ = ["frame_features", "frame_canonical_inputs", "encode_every_frame", "predict", "predict_frames"]
 
 
 def frame_features(model: HmdVAE, batch) -> Tensor:
@@ -135,3 +135,47 @@ def predict(
         shape = (0, windows.length, 22, 4, 4)
         return torch.zeros((num_samples, *shape) if mode == "sample" and num_samples > 1 else shape)
     return torch.cat(out, 1 if mode == "sample" and num_samples > 1 else 0)
+
+
+@torch.no_grad()
+def predict_frames(
+    model: HmdVAE,
+    windows,
+    window_index,
+    frame_index,
+    num_samples: int = 0,
+    generator: torch.Generator | None = None,
+    batch_size: int = 256,
+) -> tuple[Tensor, Normal]:
+    """Generated poses at chosen frames, each in the canonical frame *of its own frame t*.
+
+    window_index, frame_index: shape=[M] (frame t within its window). The inputs are those of :func:`predict`
+    with ``canonicalize="frame"`` (frame t, or its history t-15..t, in the canonical frame of t), so the
+    output sits where the truth ``C_t @ pose_t`` does (``C_t`` = ``canonical_transforms(pose_t)``).
+    num_samples: 0 decodes the posterior mean, ``S >= 1`` draws ``z ~ q`` from ``generator``.
+    Returns ``(poses, q)``: poses [M, 22, 4, 4] (mean) or [S, M, 22, 4, 4]; q: Normal of batch shape [M, d].
+    """
+    w = torch.as_tensor(window_index, dtype=torch.long).reshape(-1)
+    f = torch.as_tensor(frame_index, dtype=torch.long).reshape(-1)
+    if w.shape != f.shape:
+        raise ValueError(f"predict_frames: window_index {tuple(w.shape)} and frame_index {tuple(f.shape)} differ")
+    was_training = model.training
+    model.eval()
+    device = next(model.parameters()).device
+    locs, scales = [], []
+    for begin in range(0, len(w), batch_size):
+        rows = slice(begin, begin + batch_size)
+        batch = windows.batch(w[rows]).to(device)
+        features, _ = frame_canonical_inputs(model, batch, windows.frame, windows.keep_height)
+        q = model.encode_features(features[torch.arange(len(features)), f[rows].to(device)])
+        locs.append(q.loc)
+        scales.append(q.scale)
+    q = Normal(torch.cat(locs), torch.cat(scales)) if locs else Normal(torch.zeros(0, model.latent_dim), 1.0)
+    if num_samples == 0:
+        z = q.loc
+    else:
+        eps = torch.randn((num_samples, *q.loc.shape), generator=generator, dtype=q.loc.dtype)
+        z = q.loc + q.scale * eps.to(q.loc.device)
+    poses = model.decode(z).cpu()
+    model.train(was_training)
+    return poses, Normal(q.loc.cpu(), q.scale.cpu())

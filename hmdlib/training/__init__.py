@@ -2,7 +2,6 @@
 
 from hmdlib.training.checkpoint import CHECKPOINT_FORMAT, code_version, load_checkpoint, save_checkpoint
 from hmdlib.training.config import PAPER_GRID, SETTINGS, RunConfig, load_config
-from hmdlib.training.course import CourseModels, course_configs, course_models
 from hmdlib.training.loop import (
     CHECKPOINT_NAME,
     TrainResult,
@@ -14,9 +13,6 @@ from hmdlib.training.loop import (
 )
 
 __all__ = [
-    "CourseModels",
-    "course_configs",
-    "course_models",
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_NAME",
     "PAPER_GRID",

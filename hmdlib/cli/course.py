@@ -1,0 +1,78 @@
+"""``hmd course``: the course's shipped models.
+
+    hmd course list                          # every shipped run: world, epochs, test metrics
+    hmd course train [NAME ...] [--out DIR]  # the committed recipe: train (resumable) and export
+    hmd course check [NAME ...]              # reload each shipped model and recompute its test metrics
+
+``train`` trains into ``<cache>/course-train/<name>`` (an interrupted run continues where it stopped) and
+exports to ``hmdlib/course/weights`` (or ``--out``). Runs that freeze model 0's decoder are ordered after
+model 0; started separately, they need model 0's training checkpoint in the cache.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "course",
+        help="train, list or check the course's shipped models",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = p.add_subparsers(dest="course_command", required=True)
+    t = sub.add_parser("train", help="train and export course models (the recipe)")
+    t.add_argument("names", nargs="*", help="runs to train (default: all, in the recipe's order)")
+    t.add_argument("--out", type=Path, default=None, help="export folder (default: the package's weights)")
+    t.add_argument(
+        "--cache-dir", type=Path, default=None, help="cache (default: $HMD_CACHE_DIR or ~/.cache/hmdlib)"
+    )
+    t.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
+    t.add_argument("--progress", action="store_true", help="tqdm progress bars on stderr")
+    t.set_defaults(func=run_train)
+    c = sub.add_parser("check", help="reload shipped models and recompute their test metrics")
+    c.add_argument("names", nargs="*", help="runs to check (default: all shipped)")
+    c.add_argument("--cache-dir", type=Path, default=None)
+    c.set_defaults(func=run_check)
+    ls = sub.add_parser("list", help="list the shipped models")
+    ls.set_defaults(func=run_list)
+
+
+def run_train(args) -> int:
+    import torch
+
+    from hmdlib.course import train_course
+
+    torch.set_num_threads(max(1, args.threads))
+
+    def done(name: str, seconds: float) -> None:
+        print(f"{name}: exported ({seconds:.0f} s)", flush=True)
+
+    train_course(args.names or None, args.out, args.cache_dir, progress=args.progress, on_done=done)
+    return 0
+
+
+def run_check(args) -> int:
+    from hmdlib.course import check_shipped, shipped_names
+
+    names = args.names or shipped_names()
+    failed = 0
+    for name in names:
+        worst = check_shipped(name, cache_dir=args.cache_dir)
+        print(f"{name}: test metrics reproduced (largest relative difference {worst:.1e})", flush=True)
+    return 1 if failed else 0
+
+
+def run_list(args) -> int:
+    from hmdlib.course import read_manifest, shipped_names
+
+    for name in shipped_names():
+        m = read_manifest(name)
+        t = m["test_metrics"]
+        print(
+            f"{name:28s} {m['world']['name']:6s} {m['epochs']:3d} epochs  MPJPE {t['position_error_cm']:.2f} cm  "
+            f"legs {t['legs_position_error_cm']:.2f} cm  head+hands {t['head_hands_position_error_cm']:.2f} cm"
+        )
+    return 0

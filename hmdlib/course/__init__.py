@@ -1,0 +1,57 @@
+"""The course's models: trained once by a committed recipe, shipped as package data, loaded by the notebooks.
+
+:mod:`hmdlib.course.recipe` says what is trained and how (``hmd course train``);
+:mod:`hmdlib.course.shipped` is the file format, verified on every load.
+"""
+
+from hmdlib.course.loading import (
+    CourseModels,
+    check_shipped,
+    course_model,
+    load_course,
+    load_course_model,
+    shipped_names,
+)
+from hmdlib.course.recipe import (
+    BETAS,
+    BETAS_BEYOND,
+    CONFIG_DIR,
+    MLP_OPTIONS,
+    WORLDS,
+    CourseRun,
+    course_runs,
+    course_world,
+    train_course,
+)
+from hmdlib.course.shipped import (
+    WEIGHTS_DIR,
+    CourseModelError,
+    check_world,
+    course_metrics,
+    read_manifest,
+    world_fingerprint,
+)
+
+__all__ = [
+    "BETAS",
+    "BETAS_BEYOND",
+    "CONFIG_DIR",
+    "MLP_OPTIONS",
+    "WEIGHTS_DIR",
+    "WORLDS",
+    "CourseModelError",
+    "CourseModels",
+    "CourseRun",
+    "course_model",
+    "check_shipped",
+    "check_world",
+    "course_metrics",
+    "load_course",
+    "load_course_model",
+    "read_manifest",
+    "shipped_names",
+    "course_runs",
+    "course_world",
+    "train_course",
+    "world_fingerprint",
+]

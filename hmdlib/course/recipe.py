@@ -1,0 +1,237 @@
+"""The recipe of the course's shipped models: which runs, on which world, trained how.
+
+Every model a notebook uses is listed in :func:`course_runs` and trained once, offline, by
+:func:`train_course` (``hmd course train``): each run trains into ``<cache>/course-train/<name>`` with
+:func:`~hmdlib.training.train_or_load` (resumable: an interrupted recipe continues where it stopped, a
+finished run is loaded), then is exported to ``hmdlib/course/weights`` (:mod:`hmdlib.course.shipped`) with
+its manifest and test metrics.
+
+| runs | world | what for |
+|---|---|---|
+| ``model0`` ... ``model4`` | course world, 60 min | the five settings (notebooks 04, 05) |
+| ``model4_posterior_matching``, ``model4_matched_variance`` | course world | encoders that cover the ambiguity (05) |
+| ``mlp16`` | course world | the 16-frame MLP baseline (04) |
+| ``beta_model0_b*`` (7 betas), ``beta_model1_b*`` (5) | beta world, 20 min | the beta sweep (03) |
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+
+from hmdlib.course.shipped import course_metrics, weights_dir, world_fingerprint, write_shipped
+from hmdlib.data import PreparedData, default_cache_dir, prepare_synthetic
+from hmdlib.errors import ConfigError
+from hmdlib.evaluation.baselines import MLPRegressorBaseline
+from hmdlib.training.checkpoint import code_version
+from hmdlib.training.config import RunConfig
+from hmdlib.training.loop import CHECKPOINT_NAME, TrainResult, train_or_load
+
+__all__ = [
+    "CONFIG_DIR",
+    "WORLDS",
+    "BETAS",
+    "BETAS_BEYOND",
+    "MLP_OPTIONS",
+    "CourseRun",
+    "course_runs",
+    "course_world",
+    "train_course",
+]
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+"""The course's TOML configs, package data (a non-editable install has them)."""
+
+WORLDS = {"course": {"minutes": 60.0, "seed": 0}, "beta": {"minutes": 20.0, "seed": 0}}
+"""The synthetic worlds of the course: ``prepare_synthetic(**WORLDS[name])``, pelvis frame."""
+
+BETAS = (1e-4, 0.01, 0.1, 1.0, 5.0)
+"""The paper's beta grid (Section 5.2)."""
+BETAS_BEYOND = (50.0, 500.0)
+"""Past the grid, where the posterior collapses (notebook 03, model 0 only)."""
+
+MLP_OPTIONS = {
+    "history": 16,
+    "width": 512,
+    "depth": 3,
+    "frame": "pelvis",
+    "learning_rate": 3e-4,
+    "max_epochs": 40,
+    "patience": 8,
+}
+"""The 16-frame MLP regressor of notebook 04 (``MLPRegressorBaseline``), in the models' (pelvis) frame. At the
+baseline's default learning rate (1e-3) its validation loss diverged at epoch 6 on the course world; 3e-4 trains it
+smoothly."""
+
+
+@dataclass(frozen=True)
+class CourseRun:
+    """One shipped model: its name, world, and either a VAE ``config`` or baseline ``options``."""
+
+    name: str
+    world: str
+    config: RunConfig | None = None
+    options: dict = field(default_factory=dict)
+    decoder_from: str | None = None  # the run whose decoder this one freezes (model 0)
+
+    @property
+    def kind(self) -> str:
+        return "vae" if self.config is not None else "mlp"
+
+
+def course_world(name: str = "course", cache_dir: str | Path | None = None) -> PreparedData:
+    """The prepared (cached) synthetic world ``name`` of :data:`WORLDS`."""
+    if name not in WORLDS:
+        raise ConfigError(f"course world: unknown world {name!r}; choose one of {', '.join(WORLDS)}")
+    return prepare_synthetic(**WORLDS[name], frame="pelvis", cache_dir=cache_dir)
+
+
+def _beta_name(setting: int, beta: float) -> str:
+    return f"beta_model{setting}_b{beta:g}"
+
+
+def course_runs(config_dir: str | Path | None = None) -> dict[str, CourseRun]:
+    """Every shipped run, in training order (model 0 before the runs that freeze its decoder)."""
+    config_dir = Path(config_dir) if config_dir is not None else CONFIG_DIR
+    if not config_dir.is_dir():
+        raise ConfigError(f"course configs not found in {config_dir}")
+    runs: dict[str, CourseRun] = {}
+    for s in range(5):
+        c = RunConfig.from_toml(config_dir / f"model{s}.toml")
+        if c.setting != s:
+            raise ConfigError(f"{config_dir / f'model{s}.toml'}: setting is {c.setting}, expected {s}")
+        runs[f"model{s}"] = CourseRun(
+            f"model{s}", "course", c, decoder_from="model0" if s in (3, 4) else None
+        )
+    for objective in ("posterior_matching", "matched_variance"):
+        c = runs["model4"].config.replace(
+            name=f"course_model4_{objective}", objective=objective, max_epochs=15
+        )
+        runs[f"model4_{objective}"] = CourseRun(f"model4_{objective}", "course", c, decoder_from="model0")
+    runs["mlp16"] = CourseRun("mlp16", "course", options=dict(MLP_OPTIONS))
+    base = RunConfig.from_toml(config_dir / "beta_grid.toml")
+    for setting, betas in ((0, BETAS + BETAS_BEYOND), (1, BETAS)):
+        for beta in betas:
+            name = _beta_name(setting, beta)
+            c = base.replace(name=f"course_{name}", setting=setting, beta=beta)
+            runs[name] = CourseRun(name, "beta", c)
+    return runs
+
+
+def _train_dir(root: Path, name: str) -> Path:
+    return root / "course-train" / name
+
+
+def _export(
+    run: CourseRun, data: PreparedData, out_dir: Path, trained, wall_time: float, world: dict | None = None
+) -> None:
+    world = WORLDS[run.world] if world is None else world
+    manifest = {
+        "world": {**world, "name": run.world, "fingerprint": world_fingerprint(data)},
+        "data_manifest_hash": data.manifest_hash,
+        "code_version": code_version(),
+        "wall_time_s": round(wall_time, 1),
+        "torch_version": torch.__version__,
+    }
+    if run.kind == "vae":
+        result: TrainResult = trained
+        model = result.model.eval()
+        frozen = ("decoder.",) if run.decoder_from else ()
+        state = {k: v for k, v in model.state_dict().items() if not k.startswith(frozen)}
+        config = run.config.replace(decoder_checkpoint="")
+        manifest.update(
+            config=config.to_dict(),
+            epochs=len(result.history),
+            history=[
+                {
+                    k: v
+                    for k, v in h.items()
+                    if k in ("epoch", "train_loss", "val_loss", "val_position_error", "seconds")
+                }
+                for h in result.history
+            ],
+            test_metrics=course_metrics(model, data),
+        )
+        write_shipped(
+            out_dir, run.name, "vae", state, manifest, config=config.to_dict(), decoder_from=run.decoder_from
+        )
+    else:
+        baseline: MLPRegressorBaseline = trained
+        manifest.update(
+            options=run.options,
+            epochs=len(baseline.history_log),
+            history=baseline.history_log,
+            test_metrics=course_metrics(baseline, data),
+        )
+        write_shipped(out_dir, run.name, "mlp", baseline.state(), manifest, decoder_from=None)
+
+
+def train_course(
+    names: Sequence[str] | None = None,
+    out_dir: str | Path | None = None,
+    cache_dir: str | Path | None = None,
+    progress: bool = False,
+    on_done: Callable[[str, float], None] | None = None,
+    *,
+    max_epochs: int | None = None,
+    world_minutes: float | None = None,
+) -> list[str]:
+    """Train (or resume, or load) the runs ``names`` (default: all) and export them to ``out_dir``
+    (default: ``$HMD_COURSE_WEIGHTS`` or the package's ``weights`` folder). Returns the names exported.
+
+    ``max_epochs`` and ``world_minutes`` shrink the budget of every run (a quick rehearsal of the recipe:
+    the same runs, architectures and objectives on a smaller world, for fewer epochs).
+
+    A run that freezes model 0's decoder needs model 0 trained first: listed in the same call, it is
+    ordered after it; otherwise model 0's training checkpoint must exist in the cache.
+    ``on_done(name, seconds)`` is called after each export (the CLI prints it).
+    """
+    runs = course_runs()
+    names = list(runs) if names is None else list(names)
+    unknown = [n for n in names if n not in runs]
+    if unknown:
+        raise ConfigError(f"course runs {unknown} unknown; choose from {', '.join(runs)}")
+    names = [n for n in runs if n in names]  # the recipe's order: model 0 first
+    root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    out_dir = weights_dir(out_dir)
+    worlds: dict[str, PreparedData] = {}
+    for name in names:
+        run = runs[name]
+        world = dict(WORLDS[run.world])
+        if world_minutes is not None:
+            world["minutes"] = float(world_minutes)
+        if run.world not in worlds:
+            worlds[run.world] = prepare_synthetic(**world, frame="pelvis", cache_dir=cache_dir)
+        data = worlds[run.world]
+        start = time.perf_counter()
+        if run.kind == "vae":
+            config = run.config
+            if max_epochs is not None or world_minutes is not None:
+                config = config.replace(
+                    max_epochs=config.max_epochs if max_epochs is None else max_epochs,
+                    data_minutes=world["minutes"],
+                )
+            if run.decoder_from:
+                decoder = _train_dir(root, run.decoder_from) / CHECKPOINT_NAME
+                if not decoder.is_file():
+                    raise ConfigError(
+                        f"course run {name!r} freezes {run.decoder_from}'s decoder: train {run.decoder_from} "
+                        f"first (no {decoder})"
+                    )
+                config = config.replace(decoder_checkpoint=str(decoder))
+            trained = train_or_load(config, data, _train_dir(root, name), progress=progress)
+            wall = sum(h.get("seconds", 0.0) for h in trained.history) or (time.perf_counter() - start)
+        else:
+            options = run.options if max_epochs is None else {**run.options, "max_epochs": max_epochs}
+            trained = MLPRegressorBaseline(**options).fit(data.train, data.validation)
+            wall = time.perf_counter() - start
+        _export(
+            replace(run, config=config) if run.kind == "vae" else run, data, out_dir, trained, wall, world
+        )
+        if on_done is not None:
+            on_done(name, time.perf_counter() - start)
+    return names
