@@ -5,6 +5,11 @@
   dataset tag ``"amass/<DATASET>"``. The paper trained on the AMASS subsets KIT, MPI_HDM05 and CMU
   (:data:`PAPER_AMASS_DATASETS`); select them with ``datasets=``. AMASS's per-subject ``shape.npz``
   (betas only) is skipped as "no motion".
+
+Every file is checked as its importer documents (docs/data.md, "What each importer accepts"); frame rates
+by :func:`hmdlib.data.datasets.check_source_fps` (20-2000 Hz), the one rule for every source. Lengths are
+not checked here (sequences come back at their source rate): :func:`hmdlib.data.datasets.prepare_sequences`
+drops clips shorter than L_test and names each one.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import torch
 
 from hmdlib.data.amass import load_amass_npz
 from hmdlib.data.bvh import load_bvh
+from hmdlib.data.datasets import check_source_fps
 from hmdlib.data.motion import MotionSequence
 from hmdlib.errors import MotionDataError
 from hmdlib.skeleton import Skeleton
@@ -54,7 +60,9 @@ def _load(
 ) -> MotionSequence:
     suffix = path.suffix.lower()
     if suffix == ".bvh":
-        return load_bvh(path, skeleton_map=skeleton_map, skeleton=skeleton, torso=torso)
+        sequence = load_bvh(path, skeleton_map=skeleton_map, skeleton=skeleton, torso=torso)
+        check_source_fps(sequence.fps, str(path))  # the one rule for frame rates (AMASS applies it itself)
+        return sequence
     if suffix == ".npz":
         if path.name == "shape.npz":
             raise MotionDataError(f"{path}: no motion (AMASS body-shape file)")

@@ -282,3 +282,20 @@ def test_folder_import_names_every_dropped_clip_and_keeps_rates_true(tmp_path):
         prepare_real(tmp_path, use_cache=False)
     assert f"{tmp_path / 'short_a.npz'} (short_a): 25 frames" in str(err.value)
     assert f"{tmp_path / 'short_b.npz'} (short_b): 60 frames" in str(err.value)
+
+
+def test_directory_import_applies_the_frame_rate_rule_to_bvh_too(tmp_path, monkeypatch):
+    """A BVH whose frame time gives 5 Hz (a corrupt header) is skipped with the rule's reason, not imported."""
+    import hmdlib.data.sources as sources
+    from tests.data._toy_motion import toy_sequence
+
+    monkeypatch.setattr(
+        sources, "load_bvh", lambda path, **kw: toy_sequence(100, fps=5.0 if "slow" in path.name else 30.0)
+    )
+    for name in ("slow.bvh", "good.bvh"):
+        (tmp_path / name).write_text("stand-in: load_bvh is replaced")
+    report = import_directory(tmp_path)
+    assert [s.fps for s in report.sequences] == [30.0]
+    assert report.skipped == [
+        (str(tmp_path / "slow.bvh"), "frame rate (fps) must be a number of Hz in [20, 2000], got 5.0")
+    ]
