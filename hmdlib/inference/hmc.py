@@ -153,6 +153,7 @@ def run_hmc(
     num_steps: int | None = None,
     trajectory_length: float = math.pi / 2,
     jitter: float = 0.5,
+    max_leapfrog_steps: int = 1023,
     target_accept_prob: float = 0.8,
     max_tree_depth: int = 8,
     adapt_step_size: bool = True,
@@ -172,7 +173,9 @@ def run_hmc(
     ``u ~ U(1 - jitter, 1 + jitter)`` drawn each iteration (a fixed length can resonate with the target:
     with the mass matrix adapted, a Gaussian's whitened coordinates have period ``2 pi``, Pyro's default
     length, so a trajectory of ``2 pi`` returns where it started; ``pi / 2`` is a quarter period).
-    NUTS: ``max_tree_depth`` (at most ``2^depth - 1`` leapfrog steps per iteration).
+    HMC's steps per iteration are capped at ``max_leapfrog_steps`` (a step size adapted down to almost 0,
+    e.g. at a hard boundary, would otherwise ask for millions). NUTS: ``max_tree_depth`` (at most
+    ``2^depth - 1`` leapfrog steps per iteration).
     step_size: the initial step size (adapted when ``adapt_step_size``). progress: a tqdm bar per chain.
 
     Returns an :class:`MCMCResult` with ``chain`` (warmup + samples, C, d) (``burn_in = warmup_steps``),
@@ -189,6 +192,7 @@ def run_hmc(
         ("warmup_steps", warmup_steps, 0),
         ("thin", thin, 1),
         ("max_tree_depth", max_tree_depth, 1),
+        ("max_leapfrog_steps", max_leapfrog_steps, 1),
     ):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise InferenceInputError(f"{name} must be an integer >= {low}, got {value!r}")
@@ -270,9 +274,10 @@ def run_hmc(
                     divergences = 0
                     for t in range(total):
                         before = potential.gradients
-                        if kernel == "hmc" and num_steps is None and jitter > 0:
-                            u = 1.0 + jitter * (2.0 * float(torch.rand(())) - 1.0)
-                            k.trajectory_length = float(trajectory_length) * u
+                        if kernel == "hmc" and num_steps is None:
+                            u = 1.0 + jitter * (2.0 * float(torch.rand(()))) - jitter if jitter > 0 else 1.0
+                            cap = max_leapfrog_steps * float(k.step_size)
+                            k.trajectory_length = min(float(trajectory_length) * u, cap)
                         params = k.sample(params)
                         chain[t, c] = params["z"].detach().cpu().numpy()
                         lp[t, c] = -float(k._potential_energy_last)
