@@ -125,7 +125,7 @@ def _check_start(log_prob, z0: Tensor) -> None:
         if bool(bad.any()):
             i = int(torch.nonzero(bad)[0, 0])
             raise InferenceInputError(
-                f"log_prob is not finite at the start of chain {i} (initial[{i}]): {float(lp[i])}; "
+                f"log_prob is not finite at the start of chain {i} (initial[{i}]): {float(lp[i].detach())}; "
                 f"{int(bad.sum())} of {z.shape[0]} starts are bad"
             )
         if not lp.requires_grad:

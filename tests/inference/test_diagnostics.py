@@ -9,6 +9,7 @@ from scipy.stats import norm, rankdata
 
 from hmdlib.inference import (
     InferenceInputError,
+    arviz_diagnostics,
     autocorrelation_is_reliable,
     autocorrelation_time,
     effective_sample_size,
@@ -108,11 +109,25 @@ def test_bad_inputs_raise():
         split_rhat(np.random.default_rng(0).standard_normal((2, 10)), method="nope")
 
 
-def test_split_rhat_agrees_with_arviz_stats_when_installed():
-    """Optional oracle: ArviZ's implementation (not a dependency; skipped when absent)."""
-    array_stats = pytest.importorskip("arviz_stats.base").array_stats
+def test_split_rhat_teaching_implementation_agrees_with_arviz():
+    """split_rhat is kept as the teaching implementation; ArviZ (a dependency) is the oracle, to 1e-10."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        import arviz as az
     rng = np.random.default_rng(4)
     chains = rng.standard_normal((4, 101, 2)) * np.array([1.0, 3.0]) + rng.standard_normal((4, 1, 2))
+    np.testing.assert_allclose(split_rhat(chains), arviz_diagnostics(chains)["rhat"], rtol=1e-10)
     for ours, theirs in (("rank", "rank"), ("split", "split"), ("tail", "folded")):
-        want = array_stats.rhat(np.moveaxis(chains, -1, 0), chain_axis=-2, draw_axis=-1, method=theirs)
+        want = [az.rhat(chains[..., k], method=theirs) for k in range(2)]
         np.testing.assert_allclose(split_rhat(chains, method=ours), want, rtol=1e-10)
+
+
+def test_sokal_ess_is_close_to_arviz_ess_on_ar1_chains():
+    """effective_sample_size (emcee's Sokal window) against ArviZ's bulk ESS (Geyer, rank-normalised)."""
+    rng = np.random.default_rng(5)
+    chain = ar1(0.8, 20_000, 4, rng)  # (steps, chains); tau = 9, ESS = 80000 / 9 ~ 8900
+    ours = effective_sample_size(chain)[0]
+    theirs = arviz_diagnostics(chain.T)["ess_bulk"][0]
+    # two estimators of the same quantity, each with a few % sampling error here: agree within 15 %
+    assert abs(ours / theirs - 1) < 0.15, (ours, theirs)
+    assert abs(ours / (80_000 / 9.0) - 1) < 0.15
