@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hmdlib.data.motion import MotionSequence, Provenance
+from hmdlib.data.motion import MotionSequence, Provenance, check_source_fps
 from hmdlib.errors import MotionDataError
 from hmdlib.geometry import so3
 from hmdlib.skeleton import NUM_JOINTS, Skeleton
@@ -127,10 +127,9 @@ def load_amass_npz(
     other than :data:`POSE_WIDTHS`, no frames, a ``trans`` not [T, 3]; NaN/inf in the body's poses or in
     ``trans``, an axis-angle norm above :data:`MAX_ROTATION_ANGLE`, a ``|trans|`` above
     :data:`MAX_TRANSLATION`; a frame rate that is not one number in
-    :data:`hmdlib.data.datasets.SOURCE_FPS_RANGE`. Other keys (``betas``, ``gender``, the hands' poses) are
+    :data:`hmdlib.data.motion.SOURCE_FPS_RANGE`. Other keys (``betas``, ``gender``, the hands' poses) are
     not read, so damage there does not matter.
     """
-    from hmdlib.data.datasets import check_source_fps  # the one rule for frame rates
 
     path = Path(path)
     skeleton = skeleton or Skeleton.smpl_mean()

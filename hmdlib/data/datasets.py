@@ -24,7 +24,7 @@ import torch
 
 import hmdlib
 from hmdlib.data import cache
-from hmdlib.data.motion import MotionSequence, Provenance
+from hmdlib.data.motion import SOURCE_FPS_RANGE, MotionSequence, Provenance, check_source_fps
 from hmdlib.data.preprocess import (
     PREPROCESS_VERSION,
     SPLITS,
@@ -134,29 +134,6 @@ def _content_digest(sequences: Sequence[MotionSequence]) -> str:
 
 
 # -- what a usable clip is: the one place that decides (importers, load_source, prepare_sequences) ------------
-SOURCE_FPS_RANGE = (20.0, 2000.0)
-"""Source frame rates (Hz) hmdlib accepts: slower clips cannot reach ~30 Hz without inventing most frames,
-and no motion-capture system records bodies faster than 2 kHz (such a rate is a corrupt header)."""
-
-
-def check_source_fps(fps, where: str) -> float:
-    """The rule for a frame rate: a real number of Hz within :data:`SOURCE_FPS_RANGE` -> ``float(fps)``.
-
-    where: the file or sequence, for the message. Raises :class:`MotionDataError` ``"{where}: ..."``.
-    """
-    try:
-        value = float(fps)
-        ok = bool(np.isfinite(value)) and SOURCE_FPS_RANGE[0] <= value <= SOURCE_FPS_RANGE[1]
-    except (TypeError, ValueError, OverflowError):
-        ok = False
-    if not ok:
-        lo, hi = SOURCE_FPS_RANGE
-        raise MotionDataError(
-            f"{where}: frame rate (fps) must be a number of Hz in [{lo:g}, {hi:g}], got {fps!r}"
-        )
-    return value
-
-
 def resample(sequence: MotionSequence, target_fps: float = TARGET_FPS) -> MotionSequence:
     """``sequence`` at exactly ``target_fps`` (within ``RATE_TOLERANCE``), so that every window's frame rate is
     the one it is labelled with.

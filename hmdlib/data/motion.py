@@ -15,7 +15,7 @@ import torch
 from hmdlib.errors import MotionDataError
 from hmdlib.skeleton import NUM_JOINTS, Skeleton, forward_kinematics
 
-__all__ = ["Provenance", "MotionSequence"]
+__all__ = ["Provenance", "MotionSequence", "SOURCE_FPS_RANGE", "check_source_fps"]
 
 
 @dataclass(frozen=True)
@@ -97,3 +97,27 @@ class MotionSequence:
             skeleton=self.skeleton,
             factors={k: np.asarray(v)[start:stop:step] for k, v in self.factors.items()},
         )
+
+
+# -- the one rule for source frame rates (importers, load_source, prepare_sequences) -----------------------
+SOURCE_FPS_RANGE = (20.0, 2000.0)
+"""Source frame rates (Hz) hmdlib accepts: slower clips cannot reach ~30 Hz without inventing most frames,
+and no motion-capture system records bodies faster than 2 kHz (such a rate is a corrupt header)."""
+
+
+def check_source_fps(fps, where: str) -> float:
+    """The rule for a frame rate: a real number of Hz within :data:`SOURCE_FPS_RANGE` -> ``float(fps)``.
+
+    where: the file or sequence, for the message. Raises :class:`MotionDataError` ``"{where}: ..."``.
+    """
+    try:
+        value = float(fps)
+        ok = bool(np.isfinite(value)) and SOURCE_FPS_RANGE[0] <= value <= SOURCE_FPS_RANGE[1]
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        lo, hi = SOURCE_FPS_RANGE
+        raise MotionDataError(
+            f"{where}: frame rate (fps) must be a number of Hz in [{lo:g}, {hi:g}], got {fps!r}"
+        )
+    return value

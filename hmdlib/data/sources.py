@@ -7,7 +7,7 @@
   (betas only) is skipped as "no motion".
 
 Every file is checked as its importer documents (docs/data.md, "What each importer accepts"); frame rates
-by :func:`hmdlib.data.datasets.check_source_fps` (20-2000 Hz), the one rule for every source. Lengths are
+by :func:`hmdlib.data.motion.check_source_fps` (20-2000 Hz), the one rule for every source. Lengths are
 not checked here (sequences come back at their source rate): :func:`hmdlib.data.datasets.prepare_sequences`
 drops clips shorter than L_test and names each one.
 """
@@ -24,8 +24,7 @@ import torch
 
 from hmdlib.data.amass import load_amass_npz
 from hmdlib.data.bvh import load_bvh
-from hmdlib.data.datasets import check_source_fps
-from hmdlib.data.motion import MotionSequence
+from hmdlib.data.motion import MotionSequence, check_source_fps
 from hmdlib.errors import MotionDataError
 from hmdlib.skeleton import Skeleton
 

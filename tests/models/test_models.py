@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from hmdlib.data.preprocess import canonical_transforms
-from hmdlib.errors import CheckpointError, ConfigError
+from hmdlib.errors import CheckpointError, ConfigError, StreamingInputError
 from hmdlib.geometry import se3
 from hmdlib.models import HmdVAE, StreamingPredictor, build_model, predict
 from hmdlib.skeleton import HEAD_AND_HANDS, forward_kinematics
@@ -269,9 +269,14 @@ def test_jit_streaming_snapshots_the_weights_and_follows_the_dtype():
         assert got.dtype == torch.float64
         torch.testing.assert_close(got, want, atol=1e-9, rtol=1e-9)
     world = build_model(tiny_config(2).replace(frame="headset"))
-    lost = poses.clone()
-    lost[0, :3, :3] = 0.0
-    traced = StreamingPredictor(world, jit=True, canonicalize="headset").step(lost)
-    eager = StreamingPredictor(world, canonicalize="headset").step(lost)
+    no_heading = poses.clone()  # the head looks straight up: its forward axis has no horizontal part
+    no_heading[0, :3, :3] = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    traced = StreamingPredictor(world, jit=True, canonicalize="headset").step(no_heading)
+    eager = StreamingPredictor(world, canonicalize="headset").step(no_heading)
     assert torch.isfinite(traced).all()
     torch.testing.assert_close(traced, eager, atol=1e-4, rtol=1e-4)
+    lost = poses.clone()  # a runtime's "lost tracking" zero matrix is not a rotation: rejected, not streamed
+    lost[0, :3, :3] = 0.0
+    for jit in (True, False):
+        with pytest.raises(StreamingInputError, match="not a rotation"):
+            StreamingPredictor(world, jit=jit, canonicalize="headset").step(lost)
