@@ -163,3 +163,34 @@ def test_the_recipe_at_a_reduced_budget_gives_models_of_the_same_kind(tmp_path):
             for key in ("setting", "latent_dim", "num_blocks", "hidden_dim", "objective", "beta"):
                 assert rehearsed["config"][key] == shipped["config"][key], (name, key)
             assert type(model).__name__ == "HmdVAE"
+
+
+@pytest.mark.slow
+def test_a_wheel_ships_the_course_configs_and_weights(tmp_path):
+    """A non-editable install finds the course: the wheel holds every config and every shipped model."""
+    import subprocess
+    import sys
+    import zipfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            str(root),
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+        ],
+        check=True,
+    )
+    (wheel,) = tmp_path.glob("hmdlib-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for name in SHIPPED:
+        assert f"hmdlib/course/weights/{name}.pt" in names and f"hmdlib/course/weights/{name}.json" in names
+    assert {f"hmdlib/course/configs/model{s}.toml" for s in range(5)} <= names

@@ -2,7 +2,8 @@
 
     hmd course list                          # every shipped run: world, epochs, test metrics
     hmd course train [NAME ...] [--out DIR]  # the committed recipe: train (resumable) and export
-    hmd course check [NAME ...]              # reload each shipped model and recompute its test metrics
+    hmd course export [NAME ...]             # export finished training runs again (no training)
+    hmd course check [NAME ...] [--full]     # reload each shipped model and recompute its metrics
 
 ``train`` trains into ``<cache>/course-train/<name>`` (an interrupted run continues where it stopped) and
 exports to ``hmdlib/course/weights`` (or ``--out``). Runs that freeze model 0's decoder are ordered after
@@ -32,9 +33,16 @@ def add_parser(subparsers) -> None:
     t.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     t.add_argument("--progress", action="store_true", help="tqdm progress bars on stderr")
     t.set_defaults(func=run_train)
+    e = sub.add_parser("export", help="export finished training runs again (no training)")
+    e.add_argument("names", nargs="*", help="runs to export (default: every VAE run of the recipe)")
+    e.add_argument("--out", type=Path, default=None, help="export folder (default: the package's weights)")
+    e.add_argument("--cache-dir", type=Path, default=None)
+    e.add_argument("--threads", type=int, default=1)
+    e.set_defaults(func=run_export)
     c = sub.add_parser("check", help="reload shipped models and recompute their test metrics")
     c.add_argument("names", nargs="*", help="runs to check (default: all shipped)")
     c.add_argument("--cache-dir", type=Path, default=None)
+    c.add_argument("--full", action="store_true", help="recompute the metrics on all test windows (slower)")
     c.set_defaults(func=run_check)
     ls = sub.add_parser("list", help="list the shipped models")
     ls.set_defaults(func=run_list)
@@ -54,15 +62,26 @@ def run_train(args) -> int:
     return 0
 
 
+def run_export(args) -> int:
+    import torch
+
+    from hmdlib.course import export_course
+
+    torch.set_num_threads(max(1, args.threads))
+    export_course(
+        args.names or None, args.out, args.cache_dir, on_done=lambda n, s: print(f"{n}: exported ({s:.0f} s)")
+    )
+    return 0
+
+
 def run_check(args) -> int:
     from hmdlib.course import check_shipped, shipped_names
 
     names = args.names or shipped_names()
-    failed = 0
     for name in names:
-        worst = check_shipped(name, cache_dir=args.cache_dir)
-        print(f"{name}: test metrics reproduced (largest relative difference {worst:.1e})", flush=True)
-    return 1 if failed else 0
+        worst = check_shipped(name, cache_dir=args.cache_dir, full=args.full)
+        print(f"{name}: metrics reproduced (largest relative difference {worst:.1e})", flush=True)
+    return 0
 
 
 def run_list(args) -> int:

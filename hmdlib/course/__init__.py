@@ -21,6 +21,7 @@ from hmdlib.course.recipe import (
     CourseRun,
     course_runs,
     course_world,
+    export_course,
     train_course,
 )
 from hmdlib.course.shipped import (
@@ -52,6 +53,7 @@ __all__ = [
     "shipped_names",
     "course_runs",
     "course_world",
+    "export_course",
     "train_course",
     "world_fingerprint",
 ]

@@ -20,6 +20,7 @@ import torch
 
 from hmdlib.course.recipe import WORLDS, course_runs, course_world
 from hmdlib.course.shipped import (
+    CHECK_STRIDE,
     CourseModelError,
     check_world,
     course_metrics,
@@ -152,8 +153,11 @@ def load_course(scale: int = 1, cache_dir: str | Path | None = None, progress: b
     return CourseModels(configs, models, data, {}, shipped=False)
 
 
-def check_shipped(name: str, cache_dir: str | Path | None = None, rtol: float = 1e-3) -> float:
-    """Reload shipped model ``name``, recompute its test metrics on its world, compare with the manifest.
+def check_shipped(
+    name: str, cache_dir: str | Path | None = None, rtol: float = 1e-3, full: bool = False
+) -> float:
+    """Reload shipped model ``name``, recompute its metrics on its world, compare with the manifest:
+    ``check_metrics`` (every 16th test window, seconds), or with ``full`` the ``test_metrics`` (all windows).
 
     Returns the largest relative difference; raises CourseModelError when one exceeds ``rtol`` (the
     metrics are means over thousands of frames, so round-off moves them by about 1e-6 relative).
@@ -164,9 +168,10 @@ def check_shipped(name: str, cache_dir: str | Path | None = None, rtol: float = 
         raise CourseModelError(f"course model {name!r}: unknown world {world!r} in its manifest")
     data = course_world(world, cache_dir)
     predictor = load_course_model(name, data)
-    metrics = course_metrics(predictor, data)
+    key_set = "test_metrics" if full else "check_metrics"
+    metrics = course_metrics(predictor, data, 1 if full else CHECK_STRIDE)
     worst = 0.0
-    for key, expected in manifest["test_metrics"].items():
+    for key, expected in manifest[key_set].items():
         got = metrics.get(key)
         if got is None or not math.isfinite(got):
             raise CourseModelError(f"course model {name!r}: metric {key} not reproduced (got {got})")

@@ -16,6 +16,7 @@ its manifest and test metrics.
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -23,10 +24,17 @@ from pathlib import Path
 
 import torch
 
-from hmdlib.course.shipped import course_metrics, weights_dir, world_fingerprint, write_shipped
+from hmdlib.course.shipped import (
+    CHECK_STRIDE,
+    course_metrics,
+    half_precision,
+    weights_dir,
+    world_fingerprint,
+    write_shipped,
+)
 from hmdlib.data import PreparedData, default_cache_dir, prepare_synthetic
 from hmdlib.errors import ConfigError
-from hmdlib.evaluation.baselines import MLPRegressorBaseline
+from hmdlib.evaluation.baselines import MLPRegressorBaseline, baseline_from_state
 from hmdlib.training.checkpoint import code_version
 from hmdlib.training.config import RunConfig
 from hmdlib.training.loop import CHECKPOINT_NAME, TrainResult, train_or_load
@@ -40,6 +48,7 @@ __all__ = [
     "CourseRun",
     "course_runs",
     "course_world",
+    "export_course",
     "train_course",
 ]
 
@@ -139,9 +148,14 @@ def _export(
     }
     if run.kind == "vae":
         result: TrainResult = trained
-        model = result.model.eval()
         frozen = ("decoder.",) if run.decoder_from else ()
-        state = {k: v for k, v in model.state_dict().items() if not k.startswith(frozen)}
+        state = half_precision(
+            {k: v for k, v in result.model.state_dict().items() if not k.startswith(frozen)}
+        )
+        model = copy.deepcopy(result.model).eval()  # the model as it will be loaded: float16-rounded weights
+        model.load_state_dict({**model.state_dict(), **state}, strict=True)
+        if run.decoder_from:  # the frozen decoder as the decoder's own shipped file rounds it
+            model.decoder.load_state_dict(half_precision(model.decoder.state_dict()), strict=True)
         config = run.config.replace(decoder_checkpoint="")
         manifest.update(
             config=config.to_dict(),
@@ -155,19 +169,67 @@ def _export(
                 for h in result.history
             ],
             test_metrics=course_metrics(model, data),
+            check_metrics=course_metrics(model, data, CHECK_STRIDE),
         )
         write_shipped(
             out_dir, run.name, "vae", state, manifest, config=config.to_dict(), decoder_from=run.decoder_from
         )
     else:
         baseline: MLPRegressorBaseline = trained
+        state = half_precision(baseline.state())
+        loaded = baseline_from_state(state)
         manifest.update(
             options=run.options,
             epochs=len(baseline.history_log),
             history=baseline.history_log,
-            test_metrics=course_metrics(baseline, data),
+            test_metrics=course_metrics(loaded, data),
+            check_metrics=course_metrics(loaded, data, CHECK_STRIDE),
         )
-        write_shipped(out_dir, run.name, "mlp", baseline.state(), manifest, decoder_from=None)
+        write_shipped(out_dir, run.name, "mlp", state, manifest, decoder_from=None)
+
+
+def export_course(
+    names: Sequence[str] | None = None,
+    out_dir: str | Path | None = None,
+    cache_dir: str | Path | None = None,
+    on_done: Callable[[str, float], None] | None = None,
+) -> list[str]:
+    """Export finished training runs from ``<cache>/course-train`` again, without training (after a change of
+    the shipped format or of the metrics). Baselines are not checkpointed: they are left out (train them).
+
+    Unlike :func:`train_course` this loads each run's checkpoint as it is, without comparing the data
+    manifest hash (code edits change it); the world is matched by its fingerprint as for any shipped model.
+    """
+    from hmdlib.training.checkpoint import load_checkpoint
+
+    runs = course_runs()
+    names = [n for n in (runs if names is None else names) if runs[n].kind == "vae"]
+    root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    worlds: dict[str, PreparedData] = {}
+    done = []
+    for name in names:
+        run = runs[name]
+        path = _train_dir(root, name) / CHECKPOINT_NAME
+        start = time.perf_counter()
+        model, config, meta = load_checkpoint(path)
+        if not meta.get("finished", False):
+            raise ConfigError(
+                f"course run {name!r}: {path} is not finished; train it with `hmd course train`"
+            )
+        if config.replace(decoder_checkpoint="").identity_hash() != run.config.identity_hash():
+            raise ConfigError(
+                f"course run {name!r}: {path} was trained with another config than the recipe's"
+            )
+        if run.world not in worlds:
+            worlds[run.world] = course_world(run.world, cache_dir)
+        history = meta["history"]
+        result = TrainResult(model, config, history, meta["metrics"], path, len(history))
+        wall = sum(h.get("seconds", 0.0) for h in history)
+        _export(run, worlds[run.world], weights_dir(out_dir), result, wall)
+        done.append(name)
+        if on_done is not None:
+            on_done(name, time.perf_counter() - start)
+    return done
 
 
 def train_course(

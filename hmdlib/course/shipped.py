@@ -43,6 +43,7 @@ __all__ = [
     "world_fingerprint",
     "check_world",
     "course_metrics",
+    "half_precision",
     "write_shipped",
     "read_manifest",
     "read_weights",
@@ -116,15 +117,21 @@ def check_world(expected: dict[str, Any], data, what: str, rtol: float = FINGERP
 
 
 # ---- metrics -------------------------------------------------------------------------------------------------
+CHECK_STRIDE = 16
+"""``check_metrics`` use every 16th test window: windows start every 4 frames and span 64, so these cover the
+test frames about once, at a sixteenth of the cost of ``test_metrics`` (all windows)."""
+
+
 @torch.no_grad()
-def course_metrics(predictor, data) -> dict[str, float]:
+def course_metrics(predictor, data, stride: int = 1) -> dict[str, float]:
     """Test-split metrics of a course model or baseline, as notebook 04 reports them (frames >= 15).
 
-    predictor: an ``HmdVAE`` (posterior mean, per-frame canonical inputs) or a fitted baseline.
-    Returns Eq. (8)-(12) of :func:`~hmdlib.evaluation.evaluate_poses` (cm, cm/s, ...) plus
-    ``head_hands_position_error_cm``: the error on the observed joints (head and both wrists).
+    predictor: an ``HmdVAE`` (posterior mean, per-frame canonical inputs) or a fitted baseline;
+    stride: every ``stride``-th test window (1: all). Returns Eq. (8)-(12) of
+    :func:`~hmdlib.evaluation.evaluate_poses` (cm, cm/s, ...) plus ``head_hands_position_error_cm``: the
+    error on the observed joints (head and both wrists).
     """
-    test = data.test
+    test = data.test if stride == 1 else data.test.subset(torch.arange(0, len(data.test), stride))
     truth = torch.cat([b.global_poses for b in test.iterate(256, shuffle=False)])
     pred = predictor.predict(test) if hasattr(predictor, "fit") else predict(predictor, test)
     metrics = evaluate_poses(pred, truth, fps=test.fps, start_frame=START_FRAME)
@@ -140,6 +147,19 @@ def _sha256(path: Path) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def half_precision(state):
+    """``state`` (nested dicts of tensors) with its float32 tensors stored as float16.
+
+    The shipped weights are float16 on disk (the 20 runs fit the course's 25 MB budget) and float32 in the
+    model after loading; a manifest's metrics are those of the model as loaded, rounded weights included.
+    """
+    if isinstance(state, dict):
+        return {k: half_precision(v) for k, v in state.items()}
+    if isinstance(state, torch.Tensor) and state.dtype == torch.float32:
+        return state.half()
+    return state
 
 
 def write_shipped(
