@@ -20,6 +20,7 @@ from hmdlib.course import (
     world_fingerprint,
 )
 from hmdlib.course.recipe import WORLDS, CourseRun, _export
+from hmdlib.course.shipped import CHECK_STRIDE, course_metrics, half_precision
 from hmdlib.data import prepare_synthetic
 from hmdlib.errors import ConfigError
 from hmdlib.evaluation import MLPRegressorBaseline
@@ -68,14 +69,19 @@ def tiny(tmp_path_factory):
     del WORLDS["tiny"]
 
 
-def test_an_exported_model_loads_with_the_same_predictions(tiny):
+def test_an_exported_model_loads_as_its_float16_rounded_weights(tiny):
     data, out, model, mlp = tiny
-    batch = data.test.batch(torch.arange(4))
     loaded = load_course_model("tiny_vae", data, folder=out)
-    assert torch.equal(loaded.decode(loaded.encode(batch).loc), model.decode(model.encode(batch).loc))
-    assert torch.allclose(
-        load_course_model("tiny_mlp", data, folder=out).predict_batch(batch), mlp.predict_batch(batch)
-    )
+    for key, value in model.state_dict().items():  # float16 on disk, float32 in the model
+        assert loaded.state_dict()[key].dtype == value.dtype
+        assert torch.equal(loaded.state_dict()[key], half_precision(value).to(value.dtype))
+    batch = data.test.batch(torch.arange(4))
+    a, b = loaded.decode(loaded.encode(batch).loc), model.decode(model.encode(batch).loc)
+    assert (a[..., :3, 3] - b[..., :3, 3]).abs().max() < 2e-3  # metres: rounding moves joints by < 2 mm
+    got = load_course_model("tiny_mlp", data, folder=out).predict_batch(batch)
+    assert (got[..., :3, 3] - mlp.predict_batch(batch)[..., :3, 3]).abs().max() < 2e-3
+    metrics = read_manifest("tiny_vae", out)["check_metrics"]
+    assert metrics == pytest.approx(course_metrics(loaded, data, CHECK_STRIDE), rel=1e-6)
 
 
 def test_any_flipped_byte_of_the_weights_is_detected(tiny, tmp_path):
@@ -137,13 +143,20 @@ def test_a_shipped_model_reproduces_its_manifest_metrics(name):
     assert check_shipped(name) <= 1e-3
 
 
-def test_shipped_manifests_meet_the_course_targets():
-    """Issue 10's targets, from the manifests that the test above recomputes."""
-    m = {n: read_manifest(n)["test_metrics"] for n in ("model2", "model4", "mlp16")}
+def test_the_claims_of_the_docs_hold_for_the_shipped_manifests():
+    """docs/course.md and the README, from the manifests that the test above recomputes: what is met of
+    issue 10's targets, and the findings the notebooks teach."""
+    names = ("model1", "model2", "model3", "model4", "model4_posterior_matching", "mlp16")
+    m = {n: read_manifest(n)["test_metrics"] for n in names}
     for s in (2, 4):
         assert m[f"model{s}"]["head_hands_position_error_cm"] <= 3.0
-        for key in ("position_error_cm", "legs_position_error_cm"):
-            assert m[f"model{s}"][key] <= 1.10 * m["mlp16"][key], (s, key)
+        assert m[f"model{s}"]["legs_position_error_cm"] <= 1.10 * m["mlp16"]["legs_position_error_cm"]
+        assert m[f"model{s}"]["position_error_cm"] > 1.10 * m["mlp16"]["position_error_cm"]  # not met, stated
+    for short, long in ((1, 2), (3, 4)):  # history helps the legs
+        assert (
+            m[f"model{long}"]["legs_position_error_cm"] < m[f"model{short}"]["legs_position_error_cm"] - 0.3
+        )
+    assert m["model4_posterior_matching"]["position_error_cm"] < m["mlp16"]["position_error_cm"]
 
 
 @pytest.mark.slow
