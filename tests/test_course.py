@@ -207,3 +207,14 @@ def test_a_wheel_ships_the_course_configs_and_weights(tmp_path):
     for name in SHIPPED:
         assert f"hmdlib/course/weights/{name}.pt" in names and f"hmdlib/course/weights/{name}.json" in names
     assert {f"hmdlib/course/configs/model{s}.toml" for s in range(5)} <= names
+
+
+def test_the_course_command_lists_and_checks_the_shipped_models(capsys):
+    from hmdlib.cli import main
+
+    assert main(["course", "list"]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in listed] == SHIPPED
+    assert main(["course", "check", "model2"]) == 0
+    assert "model2: metrics reproduced" in capsys.readouterr().out
+    assert main(["course", "check", "no_such_run"]) == 2  # a clear error, not a traceback

@@ -12,17 +12,13 @@ model 0; started separately, they need model 0's training checkpoint in the cach
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
+
+from hmdlib.cli.options import add_subcommand
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "course",
-        help="train, list or check the course's shipped models",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = add_subcommand(subparsers, "course", "train, list or check the course's shipped models", __doc__)
     sub = p.add_subparsers(dest="course_command", required=True)
     t = sub.add_parser("train", help="train and export course models (the recipe)")
     t.add_argument("names", nargs="*", help="runs to train (default: all, in the recipe's order)")

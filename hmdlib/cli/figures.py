@@ -12,16 +12,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from hmdlib.cli.options import add_subcommand
 from hmdlib.errors import ConfigError
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "figures",
-        help="plot Figs. 4-7 of the paper from a sweep's results table",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = add_subcommand(subparsers, "figures", "plot Figs. 4-7 of the paper from a sweep's results table", __doc__)
     p.add_argument("--results", type=Path, required=True, help="results.csv or results.json of `hmd sweep`")
     p.add_argument("--out", type=Path, required=True, help="folder for the PNG files")
     p.add_argument("--prefix", default="sweep_", help="file-name prefix (default: sweep_)")
