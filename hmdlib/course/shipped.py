@@ -19,7 +19,6 @@ tolerance is an error that says so, never a silent retrain.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -33,6 +32,7 @@ from hmdlib.errors import CheckpointError
 from hmdlib.evaluation.metrics import evaluate_poses, per_joint_errors
 from hmdlib.models.predict import predict
 from hmdlib.skeleton import HEAD_AND_HANDS
+from hmdlib.training.checkpoint import file_sha256
 
 __all__ = [
     "WEIGHTS_DIR",
@@ -141,14 +141,6 @@ def course_metrics(predictor, data, stride: int = 1) -> dict[str, float]:
 
 
 # ---- files ---------------------------------------------------------------------------------------------------
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def half_precision(state):
     """``state`` (nested dicts of tensors) with its float32 tensors stored as float16.
 
@@ -175,7 +167,7 @@ def write_shipped(
     blob = {"format": SHIPPED_FORMAT, "name": name, "kind": kind, "state": state, **payload}
     with atomic_open(weights) as fh:
         torch.save(blob, fh)
-    manifest = {"format": SHIPPED_FORMAT, "name": name, "kind": kind, **manifest, "sha256": _sha256(weights)}
+    manifest = {"format": SHIPPED_FORMAT, "name": name, "kind": kind, **manifest, "sha256": file_sha256(weights)}
     text = json.dumps(manifest, indent=1, sort_keys=True, default=float) + "\n"
     return weights, atomic_write_text(out_dir / f"{name}.json", text)
 
@@ -203,7 +195,7 @@ def read_weights(name: str, folder: str | Path | None = None) -> tuple[dict[str,
     path = weights_dir(folder) / f"{name}.pt"
     if not path.is_file():
         raise CourseModelError(f"course model {name!r}: weights file {path} is missing")
-    digest = _sha256(path)
+    digest = file_sha256(path)
     if digest != manifest.get("sha256"):
         raise CourseModelError(
             f"course model {name!r}: {path} does not match its manifest (SHA-256 {digest[:12]}..., "
