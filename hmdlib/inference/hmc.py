@@ -29,9 +29,7 @@ with ``sampler = "hmc" | "nuts"``, the counts of target and gradient evaluations
 from __future__ import annotations
 
 import functools
-import logging
 import math
-import warnings
 from collections.abc import Callable
 
 import numpy as np
@@ -40,7 +38,7 @@ import torch
 from hmdlib.inference.diagnostics import autocorrelation_is_reliable, autocorrelation_time
 from hmdlib.inference.errors import InferenceInputError
 from hmdlib.inference.latent_posterior import HeadHandsLatentPosterior
-from hmdlib.inference.mcmc import MCMCResult, SeedLike, _LogCapture, seed_sequence
+from hmdlib.inference.mcmc import MCMCResult, SeedLike, captured_messages, seed_sequence
 
 Tensor = torch.Tensor
 
@@ -240,68 +238,59 @@ def run_hmc(
     step_sizes, inverse_mass = [], []
     devices = [z0.device] if z0.device.type == "cuda" else []
 
-    logger = logging.getLogger("pyro")
-    handler, propagate = _LogCapture("pyro"), logger.propagate
-    logger.addHandler(handler)
-    logger.propagate = False
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            for c in range(num_chains):
-                with torch.random.fork_rng(devices=devices), pyro.validation_enabled(False):
-                    torch.manual_seed(seeds[c])
-                    options = dict(
-                        potential_fn=potential,
-                        step_size=float(step_size),
-                        adapt_step_size=adapt_step_size,
-                        adapt_mass_matrix=adapt_mass_matrix,
-                        full_mass=full_mass,
-                        target_accept_prob=target_accept_prob,
-                    )
-                    if kernel == "nuts":
-                        k = kernel_class(max_tree_depth=int(max_tree_depth), **options)
-                    else:
-                        length = None if num_steps is not None else float(trajectory_length)
-                        k = kernel_class(num_steps=num_steps, trajectory_length=length, **options)
-                    k.initial_params = {"z": z0[c].clone()}
-                    k.setup(int(warmup_steps))
-                    params = k.initial_params
-                    bar = None
-                    if progress:
-                        from tqdm.auto import tqdm
+    with captured_messages("pyro") as captured:
+        for c in range(num_chains):
+            with torch.random.fork_rng(devices=devices), pyro.validation_enabled(False):
+                torch.manual_seed(seeds[c])
+                options = dict(
+                    potential_fn=potential,
+                    step_size=float(step_size),
+                    adapt_step_size=adapt_step_size,
+                    adapt_mass_matrix=adapt_mass_matrix,
+                    full_mass=full_mass,
+                    target_accept_prob=target_accept_prob,
+                )
+                if kernel == "nuts":
+                    k = kernel_class(max_tree_depth=int(max_tree_depth), **options)
+                else:
+                    length = None if num_steps is not None else float(trajectory_length)
+                    k = kernel_class(num_steps=num_steps, trajectory_length=length, **options)
+                k.initial_params = {"z": z0[c].clone()}
+                k.setup(int(warmup_steps))
+                params = k.initial_params
+                bar = None
+                if progress:
+                    from tqdm.auto import tqdm
 
-                        bar = tqdm(total=total, desc=f"{kernel} chain {c}")
-                    divergences = 0
-                    for t in range(total):
-                        before = potential.gradients
-                        if kernel == "hmc" and num_steps is None:
-                            u = 1.0 + jitter * (2.0 * float(torch.rand(()))) - jitter if jitter > 0 else 1.0
-                            cap = max_leapfrog_steps * float(k.step_size)
-                            k.trajectory_length = min(float(trajectory_length) * u, cap)
-                        params = k.sample(params)
-                        chain[t, c] = params["z"].detach().cpu().numpy()
-                        lp[t, c] = -float(k._potential_energy_last)
-                        stats["energy"][t, c] = k.last_energy
-                        stats["n_steps"][t, c] = potential.gradients - before
-                        stats["step_size"][t, c] = k.step_size
-                        now = len(k.diagnostics()["divergences"]) if t >= warmup_steps else 0
-                        diverging[t, c] = now > divergences
-                        divergences = now
-                        if bar is not None:
-                            bar.update()
+                    bar = tqdm(total=total, desc=f"{kernel} chain {c}")
+                divergences = 0
+                for t in range(total):
+                    before = potential.gradients
+                    if kernel == "hmc" and num_steps is None:
+                        u = 1.0 + jitter * (2.0 * float(torch.rand(()))) - jitter if jitter > 0 else 1.0
+                        cap = max_leapfrog_steps * float(k.step_size)
+                        k.trajectory_length = min(float(trajectory_length) * u, cap)
+                    params = k.sample(params)
+                    chain[t, c] = params["z"].detach().cpu().numpy()
+                    lp[t, c] = -float(k._potential_energy_last)
+                    stats["energy"][t, c] = k.last_energy
+                    stats["n_steps"][t, c] = potential.gradients - before
+                    stats["step_size"][t, c] = k.step_size
+                    now = len(k.diagnostics()["divergences"]) if t >= warmup_steps else 0
+                    diverging[t, c] = now > divergences
+                    divergences = now
                     if bar is not None:
-                        bar.close()
-                    step_sizes.append(float(k.step_size))
-                    inverse_mass.append(
-                        next(iter(k.inverse_mass_matrix.values())).detach().cpu().double().numpy()
-                    )
-                    k.cleanup()
-            kept = chain[warmup_steps:]
-            tau = autocorrelation_time(kept) if np.all(np.isfinite(kept)) else np.full(dim, np.nan)
-    finally:
-        logger.removeHandler(handler)
-        logger.propagate = propagate
-    messages = tuple(f"{w.category.__name__}: {w.message}" for w in caught) + tuple(handler.messages)
+                        bar.update()
+                if bar is not None:
+                    bar.close()
+                step_sizes.append(float(k.step_size))
+                inverse_mass.append(
+                    next(iter(k.inverse_mass_matrix.values())).detach().cpu().double().numpy()
+                )
+                k.cleanup()
+        kept = chain[warmup_steps:]
+        tau = autocorrelation_time(kept) if np.all(np.isfinite(kept)) else np.full(dim, np.nan)
+    messages = tuple(captured)
     if potential.nan_evaluations:
         messages += (f"log_prob returned NaN at {potential.nan_evaluations} points: treated as zero density",)
     moved = (

@@ -17,6 +17,7 @@ and records of the ``emcee`` logger are captured into :attr:`MCMCResult.warnings
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -172,6 +173,28 @@ def _install_random_state(sampler: emcee.EnsembleSampler, rng: np.random.RandomS
         raise RuntimeError("could not seed emcee.EnsembleSampler through its random_state setter")
 
 
+@contextlib.contextmanager
+def captured_messages(logger_name: str):
+    """Python warnings and records of the logger ``logger_name`` raised inside the block, kept instead of
+    printed (nbval compares stderr): ``with captured_messages("emcee") as messages:``; ``messages`` (a list of
+    str) is filled when the block exits."""
+    logger = logging.getLogger(logger_name)
+    handler, propagate = _LogCapture(logger_name), logger.propagate
+    logger.addHandler(handler)
+    logger.propagate = False
+    messages: list[str] = []
+    caught: list = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            yield messages
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = propagate
+        messages.extend(f"{w.category.__name__}: {w.message}" for w in caught)
+        messages.extend(handler.messages)
+
+
 class _LogCapture(logging.Handler):
     def __init__(self, name: str = "emcee"):
         super().__init__(level=logging.DEBUG)
@@ -229,22 +252,13 @@ def run_emcee(
     sampler = emcee.EnsembleSampler(num_walkers, dim, counted, moves=moves, vectorize=vectorize)
     _install_random_state(sampler, seeded_random_state(seed))
 
-    logger = logging.getLogger("emcee")
-    handler, propagate = _LogCapture(), logger.propagate
-    logger.addHandler(handler)
-    logger.propagate = False
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            sampler.run_mcmc(x0, int(num_steps), progress=progress)
-            chain = sampler.get_chain()
-            lp = sampler.get_log_prob()
-            kept = chain[burn_in:]
-            tau = autocorrelation_time(kept) if np.all(np.isfinite(kept)) else np.full(dim, np.nan)
-    finally:
-        logger.removeHandler(handler)
-        logger.propagate = propagate
-    messages = tuple(f"{w.category.__name__}: {w.message}" for w in caught) + tuple(handler.messages)
+    with captured_messages("emcee") as captured:
+        sampler.run_mcmc(x0, int(num_steps), progress=progress)
+        chain = sampler.get_chain()
+        lp = sampler.get_log_prob()
+        kept = chain[burn_in:]
+        tau = autocorrelation_time(kept) if np.all(np.isfinite(kept)) else np.full(dim, np.nan)
+    messages = tuple(captured)
     return MCMCResult(
         chain=chain,
         log_prob=lp,
