@@ -226,3 +226,48 @@ def test_a_fitted_baseline_saves_and_loads_with_the_same_predictions(name, tmp_p
     assert torch.equal(loaded.predict_batch(batch), fitted.predict_batch(batch))
     with pytest.raises(ConfigError, match="fit"):
         build_baseline(name).state()
+
+
+@pytest.mark.parametrize("name", ["mean", "knn", "mlp"])
+def test_a_baseline_file_round_trips_atomically(name, data, tmp_path):
+    from hmdlib.evaluation import BASELINE_FORMAT, load_baseline, save_baseline
+
+    train, val, test = data
+    kwargs = {"mlp": {"width": 16, "depth": 1, "max_epochs": 1, "history": 4}, "knn": {"k": 2}}.get(name, {})
+    fitted = build_baseline(name, frame="pelvis", **kwargs).fit(train, val)
+    path = save_baseline(fitted, tmp_path / "sub" / "baseline.pt", metadata={"trained_on": "abc"})
+    assert path.is_file() and not list(path.parent.glob(".baseline.pt.*"))  # atomic: no temporary left
+    assert torch.load(path, weights_only=True)["format"] == BASELINE_FORMAT
+    loaded = load_baseline(path)
+    batch = test.batch(torch.arange(2))
+    assert repr(loaded) == repr(fitted) and loaded.frame == "pelvis"
+    assert torch.equal(loaded.predict_batch(batch), fitted.predict_batch(batch))
+    assert loaded.metadata == {"trained_on": "abc"}
+
+
+def test_a_wrong_or_corrupt_baseline_file_is_a_clear_error(data, tmp_path):
+    from hmdlib.checkpoint_io import save_checkpoint
+    from hmdlib.errors import CheckpointError
+    from hmdlib.evaluation import load_baseline, save_baseline
+
+    train, _, _ = data
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_baseline(tmp_path / "absent.pt")
+    good = save_baseline(NearestNeighbourBaseline(k=2).fit(train), tmp_path / "good.pt")
+    (tmp_path / "truncated.pt").write_bytes(good.read_bytes()[:300])
+    with pytest.raises(CheckpointError, match=r"truncated.pt cannot be read"):
+        load_baseline(tmp_path / "truncated.pt")
+    (tmp_path / "text.pt").write_text("not a torch file")
+    with pytest.raises(CheckpointError, match=r"text.pt cannot be read"):
+        load_baseline(tmp_path / "text.pt")
+    save_checkpoint(tmp_path / "model.pt", {"format": "hmdlib-checkpoint-v1", "model_state": {}})
+    with pytest.raises(CheckpointError, match=r"model.pt is not an hmdlib baseline .*'hmdlib-checkpoint-v1'"):
+        load_baseline(tmp_path / "model.pt")
+    payload = torch.load(good, weights_only=True)
+    del payload["state"]["fitted"]["database"]
+    save_checkpoint(tmp_path / "damaged.pt", payload)
+    with pytest.raises(CheckpointError, match=r"damaged.pt holds an invalid baseline state.*database"):
+        load_baseline(tmp_path / "damaged.pt")
+    with pytest.raises(ConfigError, match="fit"):
+        save_baseline(MeanPoseBaseline(), tmp_path / "unfitted.pt")
+    assert not (tmp_path / "unfitted.pt").exists()

@@ -1,6 +1,7 @@
 """Evaluation: the paper's metrics (Eqs. 8-12), the field's metrics, baselines, realism of motion."""
 
 from hmdlib.evaluation.baselines import (
+    BASELINE_FORMAT,
     BASELINES,
     Baseline,
     MeanPoseBaseline,
@@ -9,6 +10,8 @@ from hmdlib.evaluation.baselines import (
     baseline_from_state,
     build_baseline,
     chordal_mean,
+    load_baseline,
+    save_baseline,
 )
 from hmdlib.evaluation.metrics import (
     METRIC_DESCRIPTIONS,
@@ -19,6 +22,7 @@ from hmdlib.evaluation.metrics import (
 )
 
 __all__ = [
+    "BASELINE_FORMAT",
     "BASELINES",
     "Baseline",
     "MeanPoseBaseline",
@@ -27,6 +31,8 @@ __all__ = [
     "baseline_from_state",
     "build_baseline",
     "chordal_mean",
+    "load_baseline",
+    "save_baseline",
     "METRIC_DESCRIPTIONS",
     "evaluate_poses",
     "finite_difference",

@@ -22,6 +22,11 @@ models trained with ``frame="pelvis"`` see their inputs; information a headset d
 
 The predicted body is decoded by forward kinematics (:func:`hmdlib.skeleton.forward_kinematics`) from 22 local
 rotations and a root position, so every prediction is a valid skeleton with the mean SMPL bone lengths.
+
+A fitted baseline is saved like a checkpoint (:func:`save_baseline`: one ``torch.save`` dict of format
+:data:`BASELINE_FORMAT`, written atomically by :func:`hmdlib.checkpoint_io.save_checkpoint`) and loaded with
+``weights_only=True`` (:func:`load_baseline`); :meth:`Baseline.state` / :func:`baseline_from_state` are the
+in-memory form inside it.
 """
 
 from __future__ import annotations
@@ -29,12 +34,15 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Iterator
+from pathlib import Path
 
 import torch
 from torch import nn
 
+import hmdlib
+from hmdlib.checkpoint_io import save_checkpoint
 from hmdlib.data.preprocess import canonical_transforms, heading_angle, yaw_rotation
-from hmdlib.errors import ConfigError, MotionDataError
+from hmdlib.errors import CheckpointError, ConfigError, MotionDataError
 from hmdlib.geometry import se3, se3_left_invariant_squared_distance, so3
 from hmdlib.skeleton import (
     HEAD,
@@ -55,6 +63,9 @@ __all__ = [
     "BASELINES",
     "build_baseline",
     "baseline_from_state",
+    "BASELINE_FORMAT",
+    "save_baseline",
+    "load_baseline",
     "chordal_mean",
     "history_indices",
     "headset_frame_transforms",
@@ -147,6 +158,7 @@ class Baseline:
         self.seed = seed
         self.skeleton = skeleton or Skeleton.smpl_mean()
         self.fitted = False
+        self.metadata: dict = {}  # what the file it was loaded from says about it (load_baseline)
         self.feature_mean: Tensor | None = None
         self.feature_std: Tensor | None = None
         self.options: dict = {
@@ -347,7 +359,11 @@ class NearestNeighbourBaseline(Baseline):
         return {"database": self.database, "local_rotations": self.local_rotations, "root": self.root}
 
     def _load_fitted_state(self, fitted: dict) -> None:
-        self.database, self.local_rotations, self.root = fitted["database"], fitted["local_rotations"], fitted["root"]
+        self.database, self.local_rotations, self.root = (
+            fitted["database"],
+            fitted["local_rotations"],
+            fitted["root"],
+        )
 
     def _fit(self, samples, validation, generator) -> None:
         if len(samples) < self.k:
@@ -529,7 +545,9 @@ def baseline_from_state(state: dict) -> Baseline:
     """The fitted baseline that :meth:`Baseline.state` saved. Raises ConfigError on a malformed state."""
     if not isinstance(state, dict) or not {"name", "options", "fitted"} <= set(state):
         raise ConfigError("baseline state: expected a dict with 'name', 'options' and 'fitted'")
-    baseline = build_baseline(state["name"], skeleton=Skeleton(state["rest_joints"].double()), **state["options"])
+    baseline = build_baseline(
+        state["name"], skeleton=Skeleton(state["rest_joints"].double()), **state["options"]
+    )
     try:
         baseline.feature_mean, baseline.feature_std = state["feature_mean"], state["feature_std"]
         baseline._load_fitted_state(state["fitted"])
@@ -548,3 +566,51 @@ def build_baseline(name: str, **kwargs) -> Baseline:
             f"baseline: unknown baseline {name!r}; choose one of {', '.join(BASELINES)}"
         ) from None
     return cls(**kwargs)
+
+
+# ---- the baseline file --------------------------------------------------------------------------------------
+BASELINE_FORMAT = "hmdlib-baseline-v1"
+"""The ``format`` entry of a baseline file: ``{"format", "state" (Baseline.state()), "metadata",
+"hmdlib_version"}``, a ``torch.save`` dict of plain values and tensors (``weights_only`` loadable)."""
+
+
+def save_baseline(baseline: Baseline, path: str | Path, metadata: dict | None = None) -> Path:
+    """Write a fitted baseline to ``path`` atomically (:func:`hmdlib.checkpoint_io.save_checkpoint`).
+
+    metadata: JSON-like values stored beside it (e.g. the training data's manifest hash and sources); merged
+    over ``baseline.metadata``. Raises ConfigError when the baseline is not fitted.
+    """
+    payload = {
+        "format": BASELINE_FORMAT,
+        "state": baseline.state(),
+        "metadata": {**baseline.metadata, **(metadata or {})},
+        "hmdlib_version": hmdlib.__version__,
+    }
+    return save_checkpoint(path, payload)
+
+
+def load_baseline(path: str | Path) -> Baseline:
+    """The fitted baseline that :func:`save_baseline` wrote, its ``metadata`` attribute set from the file.
+
+    Loaded with ``torch.load(weights_only=True)`` (no code is run from the file). Raises CheckpointError
+    naming the file when it is missing, unreadable (truncated, corrupt, not a torch file), of another format
+    (e.g. a model checkpoint), or holds a state that does not rebuild a baseline.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"baseline file {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # corrupt, truncated, not a torch file, or objects weights_only refuses
+        raise CheckpointError(f"baseline file {path} cannot be read ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") != BASELINE_FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(
+            f"baseline file {path} is not an hmdlib baseline (format {found!r}, expected {BASELINE_FORMAT!r})"
+        )
+    try:
+        baseline = baseline_from_state(payload.get("state"))
+    except (ConfigError, KeyError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
+        raise CheckpointError(f"baseline file {path} holds an invalid baseline state: {exc}") from None
+    baseline.metadata = dict(payload.get("metadata") or {})
+    return baseline
