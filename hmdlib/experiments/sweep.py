@@ -16,7 +16,8 @@ The grid is ``d`` (``latent_dim``) x ``n`` (``num_blocks``) x ``beta`` x model (
   (and the prediction and metric code is unchanged: otherwise the checkpoint is loaded and re-evaluated).
 
 :func:`run_sweep` runs the plan in worker processes (``concurrent.futures.ProcessPoolExecutor``, spawn,
-``torch.set_num_threads(1)`` per worker) and starts a model 3/4 run only once its model 0 has finished.
+``torch.set_num_threads(1)`` per worker) and starts a model 3/4 run only once its model 0 has finished; with
+``backend="ray"`` every run is a task on a Ray cluster instead (:mod:`hmdlib.experiments.ray_backend`).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from typing import Any
 
 from hmdlib.atomic_write import atomic_write_json
 from hmdlib.errors import CheckpointError, ConfigError
+from hmdlib.experiments.ray_backend import INSTALL_HINT, RayOptions, ray_available, run_on_ray
 from hmdlib.training.config import PAPER_GRID, RunConfig
 
 __all__ = [
@@ -53,6 +55,8 @@ __all__ = [
     "execute_run",
     "evaluation_fingerprint",
     "run_sweep",
+    "BACKENDS",
+    "RayOptions",
 ]
 
 MODEL_IDS = (0, 1, 2, 3, 4)
@@ -60,6 +64,8 @@ GRID_FIELDS = ("setting", "latent_dim", "num_blocks", "beta", "name", "decoder_c
 """RunConfig fields the sweep sets per run; overriding them in the base config is an error."""
 METRICS_FILE = "metrics.json"
 RESULT_FORMAT = "hmdlib-sweep-run-v1"
+BACKENDS = ("local", "ray")
+"""``run_sweep(backend=...)`` / ``hmd sweep --backend``: a local process pool, or tasks on a Ray cluster."""
 
 
 @dataclass(frozen=True)
@@ -461,6 +467,8 @@ def run_sweep(
     callback: EventCallback | None = None,
     progress: bool = False,
     num_threads: int = 1,
+    backend: str = "local",
+    ray_options: RayOptions | None = None,
 ) -> SweepResult:
     """Run ``plan`` (from :func:`expand_grid`): skip finished runs, train and evaluate the others, and write
     the results table ``out_dir/results.csv`` and ``out_dir/results.json`` (:mod:`hmdlib.experiments.results`;
@@ -474,7 +482,12 @@ def run_sweep(
     callback: ``callback(event, run, outcome)`` with event "start" (outcome None), "trained", "skipped" or
     "failed", called in this process as runs progress.
     progress: a tqdm bar over the runs on stderr.
-    Raises ConfigError for an empty plan, duplicate run ids, runs with different data, or ``workers < 1``.
+    backend: ``"local"`` (this process or a ``ProcessPoolExecutor``, as above) or ``"ray"``: every run a Ray
+    task (:mod:`hmdlib.experiments.ray_backend`; ``ray_options`` the :class:`RayOptions`: cluster address, resources
+    per run, retries). With Ray and no address, ``workers`` runs go at once on a local cluster started here;
+    the callback's "start" is then the submission. The table is the same as the local backend's.
+    Raises ConfigError for an empty plan, duplicate run ids, runs with different data, ``workers < 1``, an
+    unknown backend, or ``backend="ray"`` without Ray installed.
     """
     from hmdlib.experiments.results import merge_rows, write_results
 
@@ -484,6 +497,12 @@ def run_sweep(
         raise ConfigError("sweep: the plan has no runs (empty grid)")
     if workers < 1:
         raise ConfigError(f"--workers: need >= 1, got {workers}")
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend: unknown backend {backend!r}; choose one of {list(BACKENDS)}")
+    if backend == "ray" and not ray_available():
+        raise ConfigError(INSTALL_HINT)
+    if backend != "ray" and ray_options is not None:
+        raise ConfigError("sweep: Ray options given for the local backend; pass backend='ray'")
     ids = [r.run_id for r in plan]
     if len(set(ids)) != len(ids):
         raise ConfigError("sweep: the plan repeats run ids")
@@ -518,6 +537,34 @@ def run_sweep(
             bar.update(1)
         if callback is not None:
             callback(outcome.status, run, outcome)
+
+    try:
+        if backend == "ray":
+            run_on_ray(
+                plan, data, start_frame, num_threads, ray_options or RayOptions(), settle, callback, workers
+            )
+        else:
+            _run_local(plan, data, start_frame, workers, num_threads, outcomes, settle, callback)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    ordered = [outcomes[r.run_id] for r in plan]
+    csv_path, json_path, rows = write_table()
+    return SweepResult(ordered, rows, csv_path, json_path, time.perf_counter() - t_start)
+
+
+def _run_local(
+    plan: list[PlannedRun],
+    data,
+    start_frame: int,
+    workers: int,
+    num_threads: int,
+    outcomes: dict[str, RunOutcome],
+    settle: Callable[[PlannedRun, RunOutcome], None],
+    callback: EventCallback | None,
+) -> None:
+    """The local backend: runs in this process (``workers = 1``) or in a spawned process pool."""
 
     def ready(run: PlannedRun) -> bool | None:
         """True: can start; False: wait for model 0; None: model 0 failed."""
@@ -590,9 +637,3 @@ def run_sweep(
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
-        if bar is not None:
-            bar.close()
-
-    ordered = [outcomes[r.run_id] for r in plan]
-    csv_path, json_path, rows = write_table()
-    return SweepResult(ordered, rows, csv_path, json_path, time.perf_counter() - t_start)
