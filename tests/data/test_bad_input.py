@@ -21,24 +21,70 @@ GOOD = tiny_bvh_text(3)
     "text, message",
     [
         (GOOD[: GOOD.index("JOINT Spine") + 8], "no MOTION section"),
-        (GOOD.replace("Frames: 3", "Frames: 9"), "truncated: header says 9 frames"),
+        (
+            GOOD.replace("Frames: 3", "Frames: 9"),
+            "truncated: header says 9 frames (line 17), the MOTION section has 3",
+        ),
+        (
+            GOOD.replace("Frames: 3", "Frames: 2"),
+            "header says 2 frames (line 17), the MOTION section has 3 lines",
+        ),
         (GOOD.replace("}\n}\nMOTION", "}\nMOTION"), "unclosed"),
         ("\x00\x17garbage\xffMOTION\n", "not a BVH file"),
         ("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0\n}\nMOTION\n", "non-numeric token '}' in OFFSET"),
-        (GOOD.replace("0 90 0 0 0 0 10 0 0", "0 90 0 0 0 0 10 0", 1), "inconsistent channel count"),
+        (
+            GOOD.replace("0 90 0 0 0 0 10 0 0", "0 90 0 0 0 0 10 0", 1),
+            "line 19: inconsistent channel count: 8 values, the hierarchy declares 9 channels",
+        ),
         (GOOD.replace("CHANNELS 3 Zrotation", "CHANNELS 4 Zrotation"), "CHANNELS 4 lists"),
         (
             GOOD.replace(
                 "CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS 3 Zrotation Xrotation Zrotation"
             ),
-            "not 3 distinct",
+            "line 9: joint Spine: CHANNELS Zrotation Xrotation Zrotation repeats a channel",
         ),
-        (GOOD.replace("0 90 0 0 0 0 10 0 0", "0 90 abc 0 0 0 10 0 0", 1), "non-numeric token 'abc'"),
-        (GOOD.replace("0 90 0 0 0 0 10 0 0", "0 90 nan 0 0 0 10 0 0", 1), "NaN or inf"),
-        (GOOD.replace("0 90 0 0 0 0 10 0 0", "0 90 inf 0 0 0 10 0 0", 1), "NaN or inf"),
+        (GOOD.replace("0 90 0 0 0 0 10 0 0", "0 90 abc 0 0 0 10 0 0", 1), "line 19: non-numeric token 'abc'"),
+        (
+            GOOD.replace("0 90 0 0 0 0 10 0 0", "0 90 nan 0 0 0 10 0 0", 1),
+            "line 19: NaN or inf in the MOTION data ('nan' at frame 0, joint Hips Zposition)",
+        ),
+        (GOOD.replace("0 90 0 0 0 0 10 0 0", "0 90 0 0 0 0 10 0 inf", 1), "line 19: NaN or inf"),
+        (
+            GOOD.replace("0 90 0 0 0 0 10 0 0\n", "0 90 0 0 0 0 10 0 0\n0 0 0 0 1e30 0 10 0 0\n", 1).replace(
+                "Frames: 3", "Frames: 4"
+            ),
+            "line 20: 1e30 degrees at frame 1, joint Hips Xrotation is beyond 100000 (MAX_ANGLE_DEGREES",
+        ),
+        (
+            GOOD.replace("OFFSET 0 10 0", "OFFSET 0 1e9 0"),
+            "line 8: OFFSET of joint Spine value 1e9 is beyond",
+        ),
+        # repeated joint names: the pelvis would be read from the wrong joint
+        (GOOD.replace("JOINT Spine", "JOINT Hips"), "line 6: joint name 'Hips' repeats (first on line 2)"),
+        (GOOD.replace("    OFFSET 0 10 0\n", ""), "line 13: joint Spine (line 6) has no OFFSET"),
+        (
+            GOOD.replace("    CHANNELS 3 Zrotation Xrotation Yrotation\n", ""),
+            "line 13: joint Spine (line 6) has no CHANNELS",
+        ),
+        (
+            GOOD.replace("    OFFSET 0 10 0\n", "    OFFSET 0 10 0\n    OFFSET 0 10 0\n"),
+            "line 9: joint Spine: a second OFFSET",
+        ),
+        (
+            GOOD.replace("  JOINT Spine\n", "  JOINT Spine\n  JOINT Chest\n"),
+            "line 6: JOINT Spine must be followed by '{', got 'JOINT' on line 7",
+        ),
+        (GOOD.replace("JOINT Spine", "JOINT"), "line 6: JOINT without a name (followed by '{')"),
+        (GOOD.replace("    End Site\n", ""), "line 10: unexpected token '{'"),
+        (GOOD[:-1], "line 21: truncated: the file ends inside its last line (frame 2) without a line break"),
+        (GOOD[:-1] + "5", "line 21: truncated: the file ends inside its last line"),  # 0 -> 05: cut?
         (GOOD.replace("Frame Time: 0.0333333", "Frame Time: 0"), "frame time must be positive"),
         (GOOD.replace("Frame Time: 0.0333333", "Frame Time: -0.1"), "frame time must be positive"),
-        (GOOD.replace("Frame Time: 0.0333333\n", ""), "lacks 'Frames:' and 'Frame Time:'"),
+        (
+            GOOD.replace("Frame Time: 0.0333333\n", ""),
+            "line 16: MOTION section lacks 'Frames:' and 'Frame Time:'",
+        ),
+        (GOOD.replace("MOTION\n", "MOTION 3\n"), "line 16: unexpected '3' after MOTION"),
         (GOOD.replace("Frames: 3", "Frames: 0"), "no frames"),
     ],
 )
