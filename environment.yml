@@ -1,4 +1,4 @@
-# conda env create -f environment.yml && conda activate hmdlib && pip install -e ".[test]"
+# conda env create -f environment.yml && conda activate hmdlib && pip install -e ".[test,ray]"
 # Keep in sync with pyproject.toml (tests/test_packaging.py checks it).
 name: hmdlib
 channels:
@@ -28,3 +28,4 @@ dependencies:
   - pip
   - pip:
       - roma>=1.4
+      - ray>=2.40  # the sweep's Ray backend (the optional extra "ray"); on PyPI as ray

@@ -24,7 +24,8 @@ setup() {
     if [ ! -f "$stamp" ]; then
         "$VENV/bin/python" -m pip install --quiet --upgrade pip
         "$VENV/bin/python" -m pip install --quiet "torch==$TORCH_VERSION"
-        "$VENV/bin/python" -m pip install --quiet -e ".[test]"
+        # the ray extra: tests/test_sweep_ray.py runs the sweep on a local Ray cluster (ray needs no torch)
+        "$VENV/bin/python" -m pip install --quiet -e ".[test,ray]"
         # A kernel named for the venv, so JupyterLab (from any install) opens the notebooks in it.
         "$VENV/bin/python" -m ipykernel install --sys-prefix --name hmdlib --display-name "Python (hmdlib)" >/dev/null
         rm -f "$VENV"/.hmdlib-setup-*
