@@ -1,4 +1,5 @@
-"""Evaluation: the paper's metrics (Eqs. 8-12), the field's metrics, baselines, realism of motion."""
+"""Evaluation: the paper's metrics (Eqs. 8-12), the field's metrics, baselines, realism of motion, and the
+test sets a method is scored on (whole datasets or held-out splits, one result per set)."""
 
 from hmdlib.evaluation.baselines import (
     BASELINE_FORMAT,
@@ -13,12 +14,24 @@ from hmdlib.evaluation.baselines import (
     load_baseline,
     save_baseline,
 )
+from hmdlib.evaluation.evaluation_sets import (
+    EvaluationSet,
+    held_out_test_windows,
+    import_test_windows,
+    select_windows,
+)
 from hmdlib.evaluation.metrics import (
     METRIC_DESCRIPTIONS,
     evaluate_poses,
     finite_difference,
     format_metrics_table,
     per_joint_errors,
+)
+from hmdlib.evaluation.scoring import (
+    EvaluationResult,
+    evaluate_method,
+    format_results_table,
+    predict_windows,
 )
 
 __all__ = [
@@ -38,4 +51,12 @@ __all__ = [
     "finite_difference",
     "format_metrics_table",
     "per_joint_errors",
+    "EvaluationSet",
+    "import_test_windows",
+    "held_out_test_windows",
+    "select_windows",
+    "EvaluationResult",
+    "evaluate_method",
+    "format_results_table",
+    "predict_windows",
 ]

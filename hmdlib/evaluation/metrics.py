@@ -255,11 +255,14 @@ def format_metrics_table(metrics: dict[str, float], title: str | None = None) ->
     for full, legs in TABLE_ROWS:
         if full in metrics:
             lines.append(f"{full:<26}{metrics[full]:>12.3f}{metrics.get(legs, float('nan')):>12.3f}")
-    paired = {k for row in TABLE_ROWS for k in row} | {"num_windows", "num_frames"}
+    paired = {k for row in TABLE_ROWS for k in row} | {"num_windows", "num_frames", "num_samples"}
     rest = [k for k in metrics if k not in paired]
     if rest:
         lines.append(f"{'field metrics':<26}{'value':>12}")
         lines.extend(f"{k:<26}{metrics[k]:>12.3f}" for k in rest)
     if "num_windows" in metrics:
-        lines.append(f"({int(metrics['num_windows'])} windows x {int(metrics.get('num_frames', 0))} frames)")
+        counts = f"{int(metrics['num_windows'])} windows x {int(metrics.get('num_frames', 0))} frames"
+        if metrics.get("num_samples", 1) > 1:
+            counts += f" x {int(metrics['num_samples'])} samples"
+        lines.append(f"({counts})")
     return "\n".join(lines)
