@@ -1,12 +1,27 @@
-"""``hmd evaluate``: the metrics of a trained model or of a baseline on the test windows.
+"""``hmd evaluate``: the metrics of a trained model or of a baseline, on a held-out split or on whole datasets.
 
-    hmd evaluate --checkpoint runs/model2/checkpoint.pt [--mode mean|sample]
+    hmd evaluate --checkpoint runs/model2/checkpoint.pt [--mode mean|sample [--samples 20 --every 16]]
     hmd evaluate --baseline knn --history 16 [--data synthetic | --data bandai | --data PATH ...]
+    hmd evaluate --baseline mlp --data bandai --test-data cmu amass --save-baseline runs/mlp.pt
+    hmd evaluate --baseline-file runs/mlp.pt --test-data cmu amass
 
-Prints the table of the paper's metrics (Eqs. 8-12, full body and legs) and the field's (MPJPE, MPJRE, ...),
-and writes them, with per-joint errors, to a JSON file (atomically; default runs/evaluation/<label>.json).
-A checkpoint is evaluated on the data of its own config unless --data says otherwise; baselines are fitted on
-the train split (the MLP stops early on the validation split) and evaluated on the test split.
+What is scored:
+
+* without --test-data, the test split of --data (5 % of each dataset's sequences, held out), and the output
+  says so: "test split, n of N windows". A checkpoint uses the data of its own config unless --data says
+  otherwise; an empty split is an error naming the data.
+* --test-data SOURCE ...: every 64-frame window (stride 4) of each source, no split, one result (and one
+  table row) per source; every file left out (shorter than 64 frames at 30 Hz, or rejected by its importer)
+  is named.
+
+Baselines (--baseline) are fitted on the train split of --data (the MLP stops early on its validation
+split), in the --frame given (default pelvis); --save-baseline writes the fitted baseline (atomically, a
+file that --baseline-file loads). --every K / --sample-windows N score a subset of the windows (for
+--samples S > 1, whose memory grows with S x windows), stated in the output.
+
+Prints a table of the paper's metrics (Eqs. 8-12, full body and legs) and the field's (MPJPE, MPJRE, ...)
+per set, and writes them, with per-joint errors, to a JSON file (atomically; default
+runs/evaluation/<label>.json).
 """
 
 from __future__ import annotations
@@ -22,29 +37,61 @@ from hmdlib.errors import ConfigError
 
 def add_parser(subparsers) -> None:
     p = add_subcommand(
-        subparsers, "evaluate", "evaluate a checkpoint or a baseline on the test split", __doc__
+        subparsers,
+        "evaluate",
+        "evaluate a checkpoint or a baseline on a test split or whole datasets",
+        __doc__,
     )
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--checkpoint", type=Path, help="a checkpoint written by `hmd train`")
     what.add_argument(
-        "--baseline", choices=("mean", "knn", "mlp"), help="a simple baseline instead of a model"
+        "--baseline", choices=("mean", "knn", "mlp"), help="a simple baseline, fitted on --data"
+    )
+    what.add_argument(
+        "--baseline-file", type=Path, help="a fitted baseline written by --save-baseline (not refitted)"
     )
     p.add_argument(
         "--data",
         nargs="+",
         default=None,
         metavar="SOURCE",
-        help="'synthetic' (default for baselines), or real sources: bandai, cmu, amass or BVH/npz files/folders",
+        help="'synthetic' (default for baselines), or real sources: bandai, cmu, amass or BVH/npz "
+        "files/folders: what a baseline is fitted on, and whose test split is scored without --test-data",
+    )
+    p.add_argument(
+        "--test-data",
+        nargs="+",
+        default=None,
+        metavar="SOURCE",
+        help="score every 64-frame window of each source (bandai, cmu, amass or BVH/npz files/folders), "
+        "no split, one result per source",
     )
     p.add_argument(
         "--minutes", type=float, default=30.0, help="synthetic data: minutes generated (default 30)"
     )
     p.add_argument("--data-seed", type=int, default=0, help="synthetic data: generator seed (default 0)")
     p.add_argument(
-        "--frame", choices=("pelvis", "headset"), default=None, help="canonical frame (default: pelvis)"
+        "--frame",
+        choices=("pelvis", "headset"),
+        default=None,
+        help="canonical frame of the windows and of a baseline's inputs (default: the checkpoint's, the "
+        "baseline file's, or pelvis)",
     )
     p.add_argument(
-        "--mode", choices=("mean", "sample"), default="mean", help="checkpoint: decode E[z] or a sample"
+        "--mode", choices=("mean", "sample"), default="mean", help="checkpoint: decode E[z] or samples"
+    )
+    p.add_argument(
+        "--samples", type=int, default=1, help="checkpoint, --mode sample: poses drawn per frame (default 1)"
+    )
+    p.add_argument(
+        "--every", type=int, default=None, metavar="K", help="score every K-th window only (default: all)"
+    )
+    p.add_argument(
+        "--sample-windows",
+        type=int,
+        default=None,
+        metavar="N",
+        help="score at most N evenly spaced windows of each set (default: all)",
     )
     p.add_argument(
         "--seed", type=int, default=0, help="seed of the sampling (mode=sample) or of the baseline"
@@ -52,6 +99,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--history", type=int, default=1, help="baselines knn/mlp: frames of history (1 or 16)")
     p.add_argument("--k", type=int, default=8, help="baseline knn: neighbours (default 8)")
     p.add_argument("--max-epochs", type=int, default=60, help="baseline mlp: epoch limit (early stopping)")
+    p.add_argument(
+        "--save-baseline",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="--baseline: write the fitted baseline",
+    )
     add_start_frame_option(p)
     p.add_argument(
         "--label", default=None, help="name of this result (default: from the checkpoint/baseline)"
@@ -74,14 +128,41 @@ def _prepare(sources, frame: str, minutes: float, data_seed: int, cache_dir, pro
     return prepare_real(sources, frame=frame, cache_dir=cache_dir, progress=progress)
 
 
+def _source_name(sources) -> str:
+    return "synthetic" if list(sources) == ["synthetic"] else "+".join(map(str, sources))
+
+
+def _check_arguments(args: argparse.Namespace) -> None:
+    if args.save_baseline is not None and args.baseline is None:
+        raise ConfigError("--save-baseline: only with --baseline (a baseline fitted here)")
+    if args.test_data is not None and "synthetic" in args.test_data:
+        raise ConfigError(
+            "--test-data: 'synthetic' has no whole-dataset form; its test split is --data synthetic"
+        )
+    if args.test_data is not None and args.data is not None and args.baseline is None:
+        raise ConfigError(
+            "--data and --test-data: nothing is fitted here, so --data would be unused; give --test-data only"
+        )
+    if args.samples < 1:
+        raise ConfigError(f"--samples: must be a positive integer, got {args.samples}")
+    if args.samples > 1 and (args.mode != "sample" or args.checkpoint is None):
+        raise ConfigError("--samples: more than one pose per frame needs --checkpoint and --mode sample")
+    for option, value in (("--every", args.every), ("--sample-windows", args.sample_windows)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{option}: must be a positive integer, got {value}")
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from hmdlib.evaluation.metrics import evaluate_poses, format_metrics_table, per_joint_errors
+    from hmdlib.evaluation.evaluation_sets import held_out_test_windows, import_test_windows
+    from hmdlib.evaluation.metrics import format_metrics_table
+    from hmdlib.evaluation.scoring import evaluate_method, format_results_table
 
+    _check_arguments(args)
+    data = None
     method: dict
     if args.checkpoint is not None:
-        from hmdlib.models import predict
         from hmdlib.training import load_checkpoint
 
         model, config, metadata = load_checkpoint(args.checkpoint)
@@ -91,21 +172,40 @@ def run(args: argparse.Namespace) -> int:
             minutes, data_seed = config.data_minutes, config.data_seed
         else:
             sources, minutes, data_seed = args.data, args.minutes, args.data_seed
-        data = _prepare(sources, frame, minutes, data_seed, args.cache_dir, args.progress)
-        generator = torch.Generator().manual_seed(args.seed)
-        with torch.no_grad():
-            predicted = predict(model, data.test, mode=args.mode, generator=generator)
+        if args.test_data is None:
+            data = _prepare(sources, frame, minutes, data_seed, args.cache_dir, args.progress)
+        predictor = model
         label = args.label or f"{config.name}-{args.mode}"
         method = {
             "kind": "checkpoint",
             "checkpoint": str(args.checkpoint),
             "config": config.to_dict(),
             "mode": args.mode,
+            "samples": args.samples,
             "seed": args.seed,
             "trained_on": metadata.get("manifest_hash"),
         }
+    elif args.baseline_file is not None:
+        from hmdlib.evaluation.baselines import load_baseline
+
+        predictor = load_baseline(args.baseline_file)
+        frame = predictor.frame
+        if args.frame is not None and args.frame != frame:
+            raise ConfigError(
+                f"--frame {args.frame}: the baseline in {args.baseline_file} was fitted in the {frame} frame"
+            )
+        sources = args.data or ["synthetic"]
+        if args.test_data is None:
+            data = _prepare(sources, frame, args.minutes, args.data_seed, args.cache_dir, args.progress)
+        label = args.label or args.baseline_file.stem
+        method = {
+            "kind": "baseline_file",
+            "baseline_file": str(args.baseline_file),
+            "baseline": repr(predictor),
+            "trained_on": predictor.metadata.get("manifest_hash"),
+        }
     else:
-        from hmdlib.evaluation.baselines import build_baseline
+        from hmdlib.evaluation.baselines import build_baseline, save_baseline
 
         frame = args.frame or "pelvis"
         sources = args.data or ["synthetic"]
@@ -115,8 +215,8 @@ def run(args: argparse.Namespace) -> int:
             kwargs.update(k=args.k, history=args.history)
         elif args.baseline == "mlp":
             kwargs.update(history=args.history, max_epochs=args.max_epochs)
-        baseline = build_baseline(args.baseline, **kwargs).fit(data.train, data.validation)
-        predicted = baseline.predict(data.test)
+        # the baseline's inputs in the requested frame (per-frame canonicalisation at the pelvis or the head)
+        predictor = build_baseline(args.baseline, frame=frame, **kwargs).fit(data.train, data.validation)
         label = (
             args.label
             or {
@@ -125,32 +225,68 @@ def run(args: argparse.Namespace) -> int:
                 "mlp": f"mlp-h{args.history}",
             }[args.baseline]
         )
-        method = {"kind": "baseline", "baseline": repr(baseline), **kwargs}
+        method = {"kind": "baseline", "baseline": repr(predictor), "frame": frame, **kwargs}
+        if args.save_baseline is not None:
+            saved = save_baseline(
+                predictor,
+                args.save_baseline,
+                metadata={
+                    "manifest_hash": data.manifest_hash,
+                    "sources": [str(s) for s in sources],
+                    "frame": frame,
+                    "label": label,
+                },
+            )
+            method["saved_to"] = str(saved)
+            print(f"wrote baseline {saved}")
 
-    target = torch.cat([b.global_poses for b in data.test.iterate(64, shuffle=False)])
-    fps = float(data.test.fps)
-    metrics = evaluate_poses(predicted, target, fps=fps, start_frame=args.start_frame)
-    per_joint = {k: v.tolist() for k, v in per_joint_errors(predicted, target, fps, args.start_frame).items()}
-    source_name = "synthetic" if sources == ["synthetic"] else "+".join(map(str, sources))
-    print(format_metrics_table(metrics, title=f"{label} on {source_name} test ({frame} frame)"))
+    if args.test_data is not None:
+        sets = [
+            import_test_windows([source], name=str(source), frame=frame, progress=args.progress)
+            for source in args.test_data
+        ]
+    else:
+        sets = [held_out_test_windows(data, name=_source_name(sources))]
+    generator = torch.Generator().manual_seed(args.seed)
+    results = evaluate_method(
+        predictor,
+        sets,
+        mode=args.mode if args.checkpoint is not None else "mean",
+        num_samples=args.samples,
+        generator=generator,
+        windows=args.every,
+        max_windows=args.sample_windows,
+        start_frame=args.start_frame,
+    )
+    for result in results:
+        s = result.evaluation_set
+        print(format_metrics_table(result.metrics, title=f"{label} on {s.describe()} ({frame} frame)"))
+        for d in s.dropped:
+            print(f"  dropped {d['path']}: {d['reason']}")
+    if len(results) > 1:
+        print(format_results_table(results, title=f"{label}, one row per set ({frame} frame)"))
 
     output = args.output or Path("runs") / "evaluation" / f"{label}.json"
     payload = {
         "label": label,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "method": method,
-        "data": {
-            "sources": [str(s) for s in sources],
-            "frame": frame,
-            "manifest_hash": data.manifest_hash,
-            "test_windows": len(data.test),
-            "window_length": data.test.length,
-            "fps": fps,
-        },
+        "frame": frame,
         "start_frame": args.start_frame,
-        "metrics": metrics,
-        "per_joint": per_joint,
+        "results": [r.to_dict() for r in results],
     }
+    if len(results) == 1:  # the single-set layout of earlier versions, kept for readers of it
+        r, s = results[0], results[0].evaluation_set
+        payload["data"] = {
+            "sources": [str(x) for x in (args.test_data or sources)],
+            "frame": frame,
+            "manifest_hash": s.manifest_hash,
+            "test_windows": len(s),
+            "window_length": s.windows.length,
+            "fps": float(s.windows.fps),
+        }
+        payload["metrics"] = r.metrics
+        payload["per_joint"] = r.to_dict()["per_joint"]
     atomic_write_json(output, payload)
     print(f"wrote {output}")
     return 0
