@@ -287,3 +287,30 @@ def test_a_whole_real_folder_scores_more_windows_than_its_split(shared_data, tmp
         MeanPoseBaseline().fit(prepare_real(shared_data / "cmu", cache_dir=tmp_path).train), whole
     )
     assert r.metrics["num_windows"] == len(whole)
+
+
+def test_cli_a_checkpoint_draws_samples_on_a_subset_of_whole_datasets(folders, tmp_path, capsys):
+    from hmdlib.training import RunConfig, train
+    from tests.models._data import tiny_training_data
+
+    config = RunConfig(
+        setting=2, latent_dim=6, num_blocks=1, hidden_dim=32, sequence_channels=16, max_epochs=1, device="cpu"
+    )
+    checkpoint = train(config, tiny_training_data(), tmp_path / "run").checkpoint_path
+    argv = ["evaluate", "--checkpoint", str(checkpoint), "--mode", "sample", "--samples", "3"]
+    argv += ["--sample-windows", "2", "--test-data", str(folders / "a"), str(folders / "b")]
+    code, printed, _ = _run([*argv, "--output", str(tmp_path / "s.json")], capsys)
+    assert code == 0
+    results = json.loads((tmp_path / "s.json").read_text())["results"]
+    assert [r["metrics"]["num_windows"] for r in results] == [2, 2]
+    assert all(
+        r["metrics"]["num_samples"] == 3 and r["metrics"]["legs_sample_spread_cm"] > 0 for r in results
+    )
+    assert (
+        "(2 windows x 64 frames x 3 samples)" in printed
+        and "scored on 2 of them (2 evenly spaced windows)" in printed
+    )
+    code, _, err = _run(
+        ["evaluate", "--checkpoint", str(checkpoint), "--data", "x", "--test-data", "y"], capsys
+    )
+    assert code == 2 and "--data would be unused" in err
