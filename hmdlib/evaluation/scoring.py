@@ -12,7 +12,7 @@ With ``S = num_samples > 1`` the metrics are those of a single sample, averaged 
 mean over samples, windows, frames and joints), and two more describe their spread around the sample mean
 ``pbar = 1/S sum_s p_s``: ``sample_spread_cm`` = mean over windows, frames, joints of ``1/S sum_s |p_s - pbar|``,
 ``legs_sample_spread_cm`` the same over the legs. S samples of N windows hold ``S N 64 22 16`` numbers
-(20 samples of 1,600 windows: 2.9 GB in float32, twice that while scored): take a subset of the windows.
+(20 samples of 1,600 windows: 2.9 GB in float32, more while scored in float64): take a subset of the windows.
 """
 
 from __future__ import annotations
