@@ -475,6 +475,12 @@ def retarget_bvh(
     skeleton = skeleton or Skeleton.smpl_mean()
     if isinstance(skeleton_map, SkeletonMap):
         smap = skeleton_map
+        missing = sorted(smap.required_joints() - set(data.skeleton.names))
+        if missing:
+            raise MotionDataError(
+                f"{data.path}: the skeleton map {smap.name!r} does not fit: the file lacks the joints "
+                f"{missing[:6]}{' ...' if len(missing) > 6 else ''}"
+            )
     elif skeleton_map == "auto":
         smap = detect_skeleton_map(data)
     elif skeleton_map in SKELETON_FAMILIES:
