@@ -94,6 +94,17 @@ def test_the_held_out_split_says_how_many_of_the_windows_it_is():
     assert s.manifest_hash == data.manifest_hash
 
 
+def test_the_held_out_split_of_a_folder_names_the_files_its_preparation_dropped(folders):
+    from hmdlib.data import prepare_real
+
+    s = held_out_test_windows(prepare_real(folders / "a", use_cache=False), name="a")
+    assert s.total_windows == sum(num_windows(n, 64, 4) for n in (100, 120, 140)) > len(s) > 0
+    assert sorted(d["path"] for d in s.dropped) == [
+        str(folders / "a" / n) for n in ("broken.npz", "short.npz")
+    ]
+    assert s.describe().startswith(f"a: test split, {len(s)} of {s.total_windows} windows (2 files dropped)")
+
+
 def test_an_empty_test_split_is_an_error_naming_the_data_and_why():
     data = prepare_sequences(toy_dataset([150, 160]))  # fewer than 3 sequences: all go to training
     with pytest.raises(

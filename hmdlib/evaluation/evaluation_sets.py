@@ -178,11 +178,10 @@ def held_out_test_windows(data: PreparedData, name: str | None = None) -> Evalua
     test = data.test
     records = manifest.get("sequences", [])
     total = sum(num_windows(int(r["frames"]), test.length, test.stride) for r in records)
-    dropped = [
-        {"path": d.get("source", d.get("name")), "reason": d.get("reason", "")}
-        for d in manifest.get("dropped", [])
+    dropped = [  # the manifest's record of dropped clips and skipped files (hmdlib.data.datasets)
+        {"path": d.get("source", d.get("path", d.get("name"))), "reason": d.get("reason", "")}
+        for d in manifest.get("dropped", []) + manifest.get("skipped", [])
     ]
-    dropped += [{"path": s["path"], "reason": s["reason"]} for s in manifest.get("skipped", [])]
     if len(test) == 0:
         counts = manifest.get("counts", {})
         per = [
