@@ -260,3 +260,24 @@ def test_edited_evaluation_code_reevaluates_without_retraining(tiny_sweep, monke
     assert result.ids("trained") == [r.run_id for r in plan]
     assert [r.checkpoint_path.stat().st_mtime_ns for r in plan] == stamps  # loaded, not retrained
     assert run_sweep(plan, out, data=data).ids("skipped") == [r.run_id for r in plan]
+
+
+def test_backend_choice_errors(tmp_path, monkeypatch, capsys):
+    import sys
+
+    from hmdlib.experiments import RayOptions
+
+    plan = expand_grid(
+        RunConfig(), SweepGrid(models=(1,), latent_dims=(4,), blocks=(1,), betas=(1,)), tmp_path
+    )
+    with pytest.raises(ConfigError, match="unknown backend 'slurm'"):
+        run_sweep(plan, tmp_path, backend="slurm")
+    with pytest.raises(ConfigError, match="backend='ray'"):
+        run_sweep(plan, tmp_path, ray_options=RayOptions())
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed: import ray fails
+    with pytest.raises(ConfigError, match=r"pip install 'hmdlib\[ray\]'"):
+        run_sweep(plan, tmp_path, backend="ray")
+    assert main(["sweep", "--backend", "ray", "--models", "1", "--out", str(tmp_path)]) == 2
+    assert "hmdlib[ray]" in capsys.readouterr().err
+    assert main(["sweep", "--max-retries", "1", "--models", "1", "--out", str(tmp_path)]) == 2
+    assert "--max-retries: only with --backend ray" in capsys.readouterr().err

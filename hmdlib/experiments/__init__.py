@@ -1,7 +1,10 @@
-"""Experiments: the paper's hyper-parameter sweep (Section 5.2) and its results table."""
+"""Experiments: the paper's hyper-parameter sweep (Section 5.2), on this machine or a Ray cluster, and its
+results table."""
 
+from hmdlib.experiments.ray_backend import RayOptions
 from hmdlib.experiments.results import read_results, read_rows, write_results
 from hmdlib.experiments.sweep import (
+    BACKENDS,
     MODEL_IDS,
     PRESETS,
     PlannedRun,
@@ -19,9 +22,11 @@ from hmdlib.experiments.sweep import (
 )
 
 __all__ = [
+    "BACKENDS",
     "MODEL_IDS",
     "PRESETS",
     "PlannedRun",
+    "RayOptions",
     "RunOutcome",
     "SweepGrid",
     "SweepPreset",
