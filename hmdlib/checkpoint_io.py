@@ -14,6 +14,12 @@ A checkpoint is a ``torch.save`` dict (loadable with ``weights_only=True``) hold
   ``history`` (one dict per epoch), ``finished``;
 * ``resume``: what an interrupted run needs to continue bit for bit: the latest weights, the optimiser
   state, the states of the shuffling and sampling generators, the epoch counter, the early-stopping state.
+
+The file is sealed (:mod:`hmdlib.sealed_file`): the zip comment at its end holds the SHA-256 of its bytes, and
+:func:`read_checkpoint` checks it before unpickling anything, so a flipped, cut or inserted byte anywhere is a
+:class:`~hmdlib.errors.CheckpointError` naming the file, never weights read wrong. The file is still a plain
+``torch.save`` archive (``torch.load(path, weights_only=True)`` reads it). Checkpoints written before the seal
+(no zip comment) are read as before, unchecked.
 """
 
 from __future__ import annotations
@@ -23,8 +29,8 @@ from typing import Any
 
 import torch
 
-from hmdlib.atomic_write import atomic_open
 from hmdlib.errors import CheckpointError, ConfigError
+from hmdlib.sealed_file import SealError, read_sealed, write_sealed
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -58,20 +64,25 @@ _ARCHITECTURE_FIELDS = (
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
-    """Write ``payload`` to ``path`` atomically (:func:`hmdlib.atomic_write.atomic_open`)."""
-    with atomic_open(path, "wb") as fh:
-        torch.save(payload, fh)
+    """Write ``payload`` to ``path`` atomically, sealed with its SHA-256 (:func:`hmdlib.sealed_file.write_sealed`)."""
+    write_sealed(path, payload)
     return Path(path)
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The checkpoint dict at ``path``, checked for the required keys. Raises CheckpointError naming the file."""
+    """The checkpoint dict at ``path``, its content hash and required keys checked.
+
+    Raises CheckpointError naming the file when it is missing, damaged (any changed byte), truncated, not a
+    torch file or not an hmdlib checkpoint.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # corrupt, truncated, or not a torch file
+        payload, _ = read_sealed(path, allow_unsealed=True)
+    except SealError as exc:
+        raise CheckpointError(f"checkpoint {path} is {exc}") from None
+    except Exception as exc:  # unreadable, or an unsealed file that is corrupt or not a torch file
         raise CheckpointError(f"checkpoint {path} cannot be read ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"checkpoint {path} is not an hmdlib checkpoint (format {CHECKPOINT_FORMAT!r})")
