@@ -264,6 +264,95 @@ def test_bad_checkpoints_raise_checkpoint_error_naming_the_file(tmp_path):
         load_checkpoint(tmp_path / "missing.pt")
 
 
+def test_any_changed_byte_in_a_checkpoint_is_detected(tmp_path):
+    """The checkpoint is sealed with the SHA-256 of its bytes (zip comment): a flipped byte anywhere, a cut or
+    an inserted byte is a CheckpointError naming the file, never weights read wrong (issue 11: weights up to
+    2.5e38 loaded silently). The file stays a plain torch.save archive."""
+    import zipfile
+
+    result = train(tiny(1, max_epochs=1), tiny_training_data(), tmp_path / "run")
+    raw = result.checkpoint_path.read_bytes()
+    assert zipfile.ZipFile(result.checkpoint_path).comment.startswith(b"hmdlib-sha256:")
+    assert torch.load(result.checkpoint_path, weights_only=True)["finished"]
+    load_checkpoint(result.checkpoint_path)  # intact: loads
+    bad = tmp_path / "damaged.pt"
+    n = len(raw)
+    flips = sorted(set(range(0, n, max(1, n // 300))) | set(range(n - 120, n)))
+    for i in flips:
+        damaged = bytearray(raw)
+        damaged[i] ^= 0x5A
+        bad.write_bytes(bytes(damaged))
+        with pytest.raises(CheckpointError) as err:
+            load_checkpoint(bad)
+        assert str(err.value).startswith(f"checkpoint {bad} is "), (i, str(err.value))
+        assert "damaged" in str(err.value) or "truncated" in str(err.value), (i, str(err.value))
+    for mutated in (raw[: n // 2], raw[:-1], raw[:-90], raw[:100] + b"x" + raw[100:], raw + b"\n"):
+        bad.write_bytes(mutated)
+        with pytest.raises(CheckpointError, match="damaged|truncated"):
+            load_checkpoint(bad)
+
+
+def test_run_names_are_one_path_component(tmp_path):
+    """A name becomes runs/<name>: separators, '..', empty names and control characters are refused, from a
+    config file, --set, or the config inside a checkpoint (issue 11: a downloaded checkpoint named ../../x)."""
+    from hmdlib.training.checkpoint import read_checkpoint, save_checkpoint
+    from hmdlib.training.config import check_path_name
+
+    for bad in ("../../x", "..", ".", "a/b", "a\\b", "/abs", "", "  ", "x\x00y", "up..down"):
+        with pytest.raises(ConfigError, match="field 'name'.*not usable as a run folder name"):
+            RunConfig(name=bad)
+        with pytest.raises(ConfigError, match="label"):
+            check_path_name(bad, "label")
+    for good in ("model1", "course_model2_b0.1", "m3_d15_n6_b1e-05", "run 2"):
+        assert RunConfig(name=good).name == good == check_path_name(good)
+    path = tmp_path / "c.toml"
+    path.write_text('name = "../../outside"\n')
+    with pytest.raises(ConfigError, match=r"c\.toml.*'name'.*'\.\.'"):
+        load_config(path)
+    with pytest.raises(ConfigError, match="--set.*'name'.*path separator"):
+        load_config(None, ["name=a/b"])
+    result = train(tiny(1, max_epochs=1), tiny_training_data(), tmp_path / "run")
+    payload = read_checkpoint(result.checkpoint_path)
+    payload["config"]["name"] = "../../x"
+    save_checkpoint(tmp_path / "evil.pt", payload)
+    with pytest.raises(CheckpointError, match="evil.pt holds an invalid config.*'name'"):
+        load_checkpoint(tmp_path / "evil.pt")
+
+
+def test_config_that_is_a_directory_or_missing_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(ConfigError, match="is a directory, not a TOML file"):
+        RunConfig.from_toml(tmp_path)
+    (tmp_path / "latin1.toml").write_bytes(b'name = "caf\xe9"\n')
+    with pytest.raises(ConfigError, match="latin1.toml is not UTF-8 text"):
+        RunConfig.from_toml(tmp_path / "latin1.toml")
+    for command in ("train", "sweep"):
+        assert hmd_main([command, "--config", str(tmp_path)]) == 2
+        err = capsys.readouterr().err
+        assert f"config file {tmp_path} is a directory" in err and "Traceback" not in err
+        assert hmd_main([command, "--config", str(tmp_path / "absent.toml")]) == 2
+        assert "absent.toml does not exist" in capsys.readouterr().err
+
+
+def test_cli_train_writes_under_runs_and_refuses_names_leading_out(tmp_path, monkeypatch, capsys):
+    import hmdlib.cli.train as cli_train
+
+    monkeypatch.setattr(
+        cli_train, "prepare_data", lambda config, cache_dir=None, progress=False: tiny_training_data()
+    )
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    tiny_set = [f"--set={k}={json.dumps(v)}" for k, v in {**TINY, "max_epochs": 1}.items()]
+    assert hmd_main(["train", "--set", 'name="../../escaped"', *tiny_set]) == 2
+    assert "not usable as a run folder name" in capsys.readouterr().err
+    assert hmd_main(["train", "--set", "name=a/b", *tiny_set]) == 2
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == []
+    assert hmd_main(["train", "--set", "name=inside", *tiny_set]) == 0
+    assert [p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file()] == [
+        Path("work/runs/inside") / CHECKPOINT_NAME
+    ]
+
+
 def test_progress_bars_only_on_request(tmp_path, capsys):
     train(tiny(1, max_epochs=1), tiny_training_data(), progress=True)
     captured = capsys.readouterr()

@@ -16,6 +16,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,7 @@ except ModuleNotFoundError:  # Python 3.10
 from hmdlib.errors import ConfigError
 from hmdlib.skeleton import HEAD_AND_HANDS
 
-__all__ = ["RunConfig", "SETTINGS", "load_config", "parse_override", "PAPER_GRID"]
+__all__ = ["RunConfig", "SETTINGS", "load_config", "parse_override", "PAPER_GRID", "check_path_name"]
 
 SETTINGS = {
     0: "full body at t -> full body at t (decoder pre-training)",
@@ -50,6 +51,35 @@ _DEVICES_PREFIX = ("auto", "cpu", "cuda", "mps")
 _LIKELIHOODS = ("full_body", "head_and_hands")
 _OBJECTIVES = ("elbo", "posterior_matching", "matched_variance")
 _LR_SCHEDULES = ("constant", "cosine")
+
+
+def check_path_name(value: str, what: str = "name") -> str:
+    """``value`` when it can be one component of a path below a folder the user named (a run folder
+    ``runs/<name>``, a result file ``<label>.json``); raises :class:`ConfigError` naming ``what`` otherwise.
+
+    Refused: an empty or all-blank name, ``.`` and ``..`` and any name containing ``..``, a path separator
+    (``/``, ``\\``, the system's own), a NUL or other control character. A name from an untrusted source (a
+    downloaded checkpoint's config) can then not write outside the folder it is joined to.
+    """
+    if not isinstance(value, str):
+        raise ConfigError(f"{what}: expected a string, got {type(value).__name__}")
+    why = _path_name_problem(value)
+    if why is not None:
+        raise ConfigError(f"{what} {value!r} {why}")
+    return value
+
+
+def _path_name_problem(value: str) -> str | None:
+    if not value.strip():
+        return "is empty"
+    if ".." in value or value == ".":
+        return "contains '..' (or is '.'): a name must not lead out of its folder"
+    if any(sep in value for sep in {"/", "\\", os.sep, os.altsep or "/"}):
+        return "contains a path separator: a name is one folder or file name, not a path"
+    if any(ord(ch) < 32 or ord(ch) == 127 for ch in value):
+        return "contains a control character"
+    return None
+
 
 # what _validate checks field by field: the allowed values of the fields with a fixed set of choices, and
 # lower bounds ((fields, ">=" or ">", bound), in the order they are checked)
@@ -210,6 +240,9 @@ class RunConfig:
                 "objective",
                 "posterior matching needs model 0's encoder and decoder: settings 3 and 4 only",
             )
+        problem = _path_name_problem(self.name)
+        if problem is not None:
+            raise bad("name", f"not usable as a run folder name: {problem}")
         if self.data_source == "real" and not self.data_paths:
             raise bad("data_paths", 'data_source = "real" needs at least one path')
         if not self.device.startswith(_DEVICES_PREFIX):
@@ -268,6 +301,12 @@ class RunConfig:
                 values = tomllib.load(fh)
         except FileNotFoundError:
             raise ConfigError(f"config file {path} does not exist") from None
+        except IsADirectoryError:
+            raise ConfigError(f"config file {path} is a directory, not a TOML file") from None
+        except OSError as exc:
+            raise ConfigError(f"config file {path} cannot be read ({exc.strerror or exc})") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"config file {path} is not UTF-8 text ({exc.reason})") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
         nested = [k for k, v in values.items() if isinstance(v, dict)]
