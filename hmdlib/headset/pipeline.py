@@ -1,0 +1,135 @@
+"""From a headset log to the model's input and to a body: the steps of ``hmd stream`` as functions.
+
+    log (device convention, device rate)
+      -> poses: quaternions -> matrices, change of basis (conventions), tracker -> joint (offsets)
+      -> resampled to 30 Hz on SE(3), validity carried (resample)
+      -> calibrated: floor at y = 0, +Z the start heading (calibration)
+      -> lost trackers held (calibration.hold_last_valid)
+      -> StreamingPredictor(model, canonicalize="headset") frame by frame -> bodies [M, 22, 4, 4]
+
+:func:`headset_input` does all but the last step and returns a :class:`HeadsetInput`; :func:`stream_bodies`
+runs a model over it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from hmdlib.errors import ConfigError
+from hmdlib.headset.calibration import (
+    CALIBRATION_SECONDS,
+    MAX_HEAD_GAP,
+    Calibration,
+    estimate_calibration,
+    hold_last_valid,
+)
+from hmdlib.headset.conventions import device_to_smpl, get_convention, pose_from_position_quaternion
+from hmdlib.headset.errors import HeadsetInputError
+from hmdlib.headset.log import HeadsetLog
+from hmdlib.headset.offsets import DEFAULT_OFFSETS, TrackerOffsets
+from hmdlib.headset.resample import MAX_GAP, TrackedStream, make_stream, resample_stream
+
+Tensor = torch.Tensor
+
+__all__ = ["HeadsetInput", "log_to_stream", "headset_input", "stream_bodies"]
+
+
+@dataclass(frozen=True)
+class HeadsetInput:
+    """A log ready for a model: times [M] (s, from the log's first sample), poses [M, 3, 4, 4] float64 of
+    the head and wrist joints (SMPL frame, calibrated, lost trackers held), valid [M, 3] (tracked after
+    resampling), held [M, 3] (= ~valid: the pose was held), fps, the calibration, and counts of the raw
+    log (samples, repeated samples merged)."""
+
+    times: Tensor
+    poses: Tensor
+    valid: Tensor
+    held: Tensor
+    fps: float
+    calibration: Calibration
+    convention: str
+    raw_samples: int
+    repeated_samples: int
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.times.shape[0])
+
+
+def log_to_stream(
+    log: HeadsetLog, convention: str | None = None, offsets: TrackerOffsets | None = DEFAULT_OFFSETS
+) -> tuple[TrackedStream, int, str]:
+    """The log's joint poses in hmdlib's frame at the device's times -> ``(stream, repeats merged,
+    convention name)``. ``convention`` overrides the log's own; one of them must name it. ``offsets=None``:
+    no offsets (the log already holds SMPL joints)."""
+    if convention is None and log.convention is None:
+        raise ConfigError(
+            f"{log.source}: the log does not name its convention; give one (openxr, unity or hmdlib)"
+        )
+    conv = get_convention(convention if convention is not None else log.convention)
+    quaternions = torch.where(
+        log.valid[..., None], log.quaternions, log.quaternions.new_tensor([0, 0, 0, 1.0])
+    )
+    positions = torch.where(log.valid[..., None], log.positions, torch.zeros(()))
+    device = pose_from_position_quaternion(positions, quaternions, log.source)
+    poses = device_to_smpl(device, conv)
+    if offsets is not None:
+        poses = offsets.tracker_to_joint(poses)
+    stream, repeats = make_stream(log.times - log.times[0], poses, log.valid, log.source)
+    return stream, repeats, conv.name
+
+
+def headset_input(
+    log: HeadsetLog,
+    convention: str | None = None,
+    offsets: TrackerOffsets | None = DEFAULT_OFFSETS,
+    fps: float = 30.0,
+    max_gap: float = MAX_GAP,
+    calibration: Calibration | None = None,
+    calibration_seconds: float = CALIBRATION_SECONDS,
+    floor_height: float | None = None,
+    head_height: float | None = None,
+    max_head_gap: float = MAX_HEAD_GAP,
+) -> HeadsetInput:
+    """A headset log as the model's input (module docstring): converted, resampled to ``fps``, calibrated
+    (``calibration``, or estimated from the first ``calibration_seconds`` with ``floor_height`` /
+    ``head_height``, :func:`~hmdlib.headset.calibration.estimate_calibration`), lost trackers held."""
+    stream, repeats, name = log_to_stream(log, convention, offsets)
+    times, poses, valid = resample_stream(stream, fps, max_gap)
+    if times.shape[0] < 1 or not valid[:, 0].any():
+        raise HeadsetInputError(f"{log.source}: the head is never tracked")
+    if calibration is None:
+        calibration = estimate_calibration(
+            times, poses[:, 0], valid[:, 0], calibration_seconds, floor_height, head_height
+        )
+    poses = torch.where(valid[..., None, None], calibration.apply(poses), poses)
+    filled, held = hold_last_valid(poses, valid, fps, max_head_gap)
+    return HeadsetInput(times, filled, valid, held, float(fps), calibration, name, log.num_samples, repeats)
+
+
+def stream_bodies(
+    model, frames: HeadsetInput, frame: str = "headset", jit: bool = False, progress=None
+) -> Tensor:
+    """The model's body for each frame, from :class:`~hmdlib.models.StreamingPredictor` with
+    ``canonicalize="headset"`` (world coordinates in and out) -> [M, 22, 4, 4] float64.
+
+    frame: the frame the model was trained in. ``"headset"`` is what a live stream needs. ``"pelvis"``
+    (the course's models) is accepted as an approximation: the window is expressed in the head's frame,
+    whose origin is the head's ground point, where the model expects the pelvis's (a few centimetres off
+    standing, more when bending); the caller is told so by the CLI. progress: a callable(frame) or None.
+    """
+    from hmdlib.models.streaming import StreamingPredictor
+
+    if frame not in ("headset", "pelvis"):
+        raise ConfigError(f"stream_bodies: frame must be 'headset' or 'pelvis', got {frame!r}")
+    first = next(model.parameters())
+    predictor = StreamingPredictor(model, jit=jit, canonicalize="headset")
+    x = frames.poses.to(dtype=first.dtype, device=first.device)
+    out = torch.empty(frames.num_frames, 22, 4, 4, dtype=torch.float64)
+    for m in range(frames.num_frames):
+        out[m] = predictor.step(x[m]).double().cpu()
+        if progress is not None:
+            progress(m)
+    return out
