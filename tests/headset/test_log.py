@@ -1,0 +1,96 @@
+"""The headset log format: CSV and JSON lines round trips, the committed example log, bad files."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from hmdlib.errors import ConfigError
+from hmdlib.headset import CSV_COLUMNS, HeadsetInputError, HeadsetLog, read_headset_log, write_headset_log
+from tests.conftest import ROOT
+
+EXAMPLE = ROOT / "examples" / "headset_unity_90hz.csv"
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".jsonl"])
+def test_round_trip(unity_log, tmp_path, suffix):
+    log, _ = unity_log
+    path = write_headset_log(tmp_path / f"log{suffix}", log)
+    back = read_headset_log(path)
+    assert back.convention == "unity" and back.num_samples == log.num_samples
+    assert torch.equal(back.valid, log.valid)
+    assert torch.allclose(back.times, log.times, atol=1e-6)
+    v = log.valid[..., None]
+    assert torch.allclose(torch.where(v, back.positions, 0), torch.where(v, log.positions, 0), atol=1e-6)
+    assert torch.allclose(torch.where(v, back.quaternions, 0), torch.where(v, log.quaternions, 0), atol=1e-6)
+
+
+def test_the_example_log_is_a_device_log():
+    log = read_headset_log(EXAMPLE)
+    assert log.convention == "unity"
+    dt = log.times[1:] - log.times[:-1]
+    assert 80 < 1 / dt[dt > 0].median().item() < 100  # 90 Hz
+    assert (dt == 0).sum() == 1  # one repeated sample
+    assert (~log.valid[:, 1]).any() and log.valid[:, [0, 2]].all()  # the left controller drops out
+    assert EXAMPLE.stat().st_size < 20_000
+
+
+def _write(tmp_path, text: str, name: str = "bad.csv"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _row(t: float, q=(0, 0, 0, 1), valid=(1, 1, 1), head_p=("0", "1.6", "0"), left_q=None) -> str:
+    fields = [str(t)]
+    for k in range(3):
+        p = head_p if k == 0 else ("0.1", "1.0", "0.2")
+        qk = left_q if (k == 1 and left_q is not None) else q
+        fields += [*p, *(str(v) for v in qk), str(valid[k])]
+    return ",".join(fields)
+
+
+def test_bad_files_are_named(tmp_path):
+    header = "# convention: unity\n" + ",".join(CSV_COLUMNS) + "\n"
+    path = _write(tmp_path, header + _row(0.0) + "\n" + _row(0.01, q=(0, 0, 0, 3)) + "\n")
+    with pytest.raises(HeadsetInputError, match=r"bad.csv: sample 1 .* head: quaternion .* norm 3\.000000"):
+        read_headset_log(path)
+    path = _write(tmp_path, header + _row(0.02) + "\n" + _row(0.01) + "\n")
+    with pytest.raises(HeadsetInputError, match="timestamps go backwards at sample 1"):
+        read_headset_log(path)
+    path = _write(tmp_path, header + _row(0.0, head_p=("nan", "1.6", "0")) + "\n")
+    with pytest.raises(HeadsetInputError, match="head: NaN or inf in a sample flagged valid"):
+        read_headset_log(path)
+    path = _write(tmp_path, header + _row(0.0, head_p=("x", "1.6", "0")) + "\n")
+    with pytest.raises(HeadsetInputError, match=r"bad.csv:3 \(head_px\): 'x' is not a number"):
+        read_headset_log(path)
+    path = _write(tmp_path, "time,head_px\n0,0\n")
+    with pytest.raises(HeadsetInputError, match="the header lacks the columns"):
+        read_headset_log(path)
+    path = _write(tmp_path, "# convention: vive\n" + ",".join(CSV_COLUMNS) + "\n" + _row(0.0) + "\n")
+    with pytest.raises(ConfigError, match="unknown headset convention 'vive'"):
+        read_headset_log(path)
+    path = _write(
+        tmp_path, '{"time": 0, "head": {"position": [0, 1], "quaternion": [0, 0, 0, 1]}}\n', "bad.jsonl"
+    )
+    with pytest.raises(HeadsetInputError, match=r"bad.jsonl:1 \(head.position\): expected a list of 3"):
+        read_headset_log(path)
+    with pytest.raises(HeadsetInputError, match="unknown headset log format '.txt'"):
+        read_headset_log(_write(tmp_path, "", "log.txt"))
+    # an invalid tracker's values are ignored (zeros, NaN, empty)
+    path = _write(tmp_path, header + _row(0.0, left_q=(0, 0, 0, 0), valid=(1, 0, 1)) + "\n")
+    assert read_headset_log(path).valid.tolist() == [[True, False, True]]
+
+
+def test_shapes_are_checked():
+    with pytest.raises(HeadsetInputError, match="a headset log needs times"):
+        HeadsetLog(
+            torch.zeros(2), torch.zeros(2, 3, 3), torch.zeros(2, 3, 3), torch.ones(2, 3, dtype=torch.bool)
+        )
+    nan = torch.full((1, 3, 3), math.nan)
+    log = HeadsetLog(
+        torch.zeros(1), nan, torch.full((1, 3, 4), math.nan), torch.zeros(1, 3, dtype=torch.bool)
+    )
+    assert log.num_samples == 1

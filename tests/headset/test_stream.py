@@ -1,0 +1,166 @@
+"""From a device log to a body: conversion + offsets + resampling + calibration against the motion that
+made the log, the hold policy, BVH export read back by hmdlib's reader, and ``hmd stream`` end to end."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hmdlib.cli import main
+from hmdlib.data.preprocess import canonical_transform_from_reference, heading_angle
+from hmdlib.headset import (
+    Calibration,
+    HeadsetInputError,
+    device_log_from_motion,
+    headset_input,
+    hold_last_valid,
+    read_headset_log,
+    stream_bodies,
+    write_bvh,
+    write_headset_log,
+)
+from hmdlib.headset.export import bvh_round_trip_error, read_bvh_joints
+from hmdlib.skeleton import HEAD_AND_HANDS, forward_kinematics
+from tests.conftest import ROOT
+
+F64 = torch.float64
+
+
+def _truth(sequence, frames: int) -> torch.Tensor:
+    """The sequence's head and wrists at 30 Hz (it is made at 120 Hz)."""
+    return sequence.global_poses().double()[::4][:frames, list(HEAD_AND_HANDS)]
+
+
+def test_a_unity_log_gives_back_the_motion(unity_log):
+    log, sequence = unity_log
+    frames = headset_input(log)
+    assert frames.convention == "unity" and frames.repeated_samples == 1
+    assert frames.num_frames == 75  # 2.5 s at 30 Hz, from the first sample to the last
+    truth = _truth(sequence, frames.num_frames)
+    # up to the start heading and ground origin that the calibration chooses: the same poses
+    a = canonical_transform_from_reference(frames.poses[0, 0]) @ frames.poses
+    b = canonical_transform_from_reference(truth[0, 0]) @ truth
+    err = (a[..., :3, 3] - b[..., :3, 3]).norm(dim=-1)
+    valid = frames.valid
+    assert err[valid].max() < 0.004  # m: jitter + two interpolations
+    rot = torch.linalg.matrix_norm(a[..., :3, :3] - b[..., :3, :3])
+    assert rot[valid].max() < 0.02
+    # heights kept (floor at 0 in the device), facing +Z at the start
+    assert (frames.poses[..., 1, 3] - truth[..., 1, 3])[valid].abs().max() < 0.004
+    psi = heading_angle(frames.poses[frames.times <= 0.5, 0, :3, :3])  # the calibration's first 0.5 s
+    assert abs(math.atan2(psi.sin().mean().item(), psi.cos().mean().item())) < 1e-9
+    # the left controller was lost from 0.8 to 1.2 s: those frames hold its last valid pose
+    lost = ~valid[:, 1]
+    assert 10 <= int(lost.sum()) <= 14 and valid[:, [0, 2]].all()
+    first = int(torch.nonzero(lost)[0, 0])
+    assert torch.equal(frames.poses[lost, 1], frames.poses[first - 1, 1].expand(int(lost.sum()), 4, 4))
+    assert torch.equal(frames.held, ~valid)
+
+
+@pytest.mark.parametrize("convention", ["openxr", "hmdlib"])
+def test_every_convention_gives_the_same_input(unity_log, convention):
+    _, sequence = unity_log
+    ref = headset_input(device_log_from_motion(sequence, "unity", seed=1))
+    other = headset_input(device_log_from_motion(sequence, convention, seed=1))
+    assert torch.allclose(other.poses, ref.poses, atol=1e-9)
+
+
+def test_floor_and_head_height():
+    from hmdlib.data.synthetic import generate_sequence
+
+    sequence = generate_sequence(1.0, 5, fps=120.0, activities=["stand"])
+    # a LOCAL space: the device origin at eye level, the floor 1.6 m below it
+    log = device_log_from_motion(sequence, "openxr", device_origin=(0.0, 1.6, 0.0), dropouts=(), seed=2)
+    truth = _truth(sequence, 30)
+    head_y = truth[:15, 0, 1, 3].mean().item()
+    by_floor = headset_input(log, floor_height=-1.6)
+    assert (by_floor.poses[..., 1, 3] - truth[..., 1, 3]).abs().max() < 0.003
+    by_height = headset_input(log, head_height=head_y)
+    assert torch.allclose(by_height.poses, by_floor.poses, atol=1e-3)  # the head height of 15 vs 16 frames
+    fixed = headset_input(log, calibration=Calibration(floor_height=-1.6))
+    assert (fixed.poses[..., 1, 3] - truth[..., 1, 3]).abs().max() < 0.003
+
+
+def test_hold_policy_and_head_loss():
+    poses = torch.eye(4, dtype=F64).repeat(30, 3, 1, 1)
+    poses[:, :, 0, 3] = torch.arange(30, dtype=F64)[:, None]
+    valid = torch.ones(30, 3, dtype=torch.bool)
+    valid[:3, 2] = False  # right hand not yet tracked: its first valid pose
+    valid[10:20, 1] = False  # left hand lost for 1/3 s: its last valid pose
+    valid[5:12, 0] = False  # head lost for 7 frames = 0.23 s: held
+    out, held = hold_last_valid(poses, valid, 30.0)
+    assert out[:3, 2, 0, 3].tolist() == [3.0] * 3
+    assert out[10:20, 1, 0, 3].tolist() == [9.0] * 10
+    assert out[5:12, 0, 0, 3].tolist() == [4.0] * 7
+    assert torch.equal(held, ~valid)
+    valid[5:14, 0] = False  # 9 frames = 0.3 s > 0.25 s
+    with pytest.raises(HeadsetInputError, match=r"the head is lost for 0\.30 s"):
+        hold_last_valid(poses, valid, 30.0)
+    valid[:, 0] = True
+    valid[:, 1] = False
+    with pytest.raises(HeadsetInputError, match="the left hand is never tracked"):
+        hold_last_valid(poses, valid, 30.0)
+
+
+@pytest.mark.parametrize("units, order", [("m", "ZXY"), ("cm", "ZYX")])
+def test_bvh_round_trip_through_hmdlibs_reader(tmp_path, units, order):
+    g = torch.Generator().manual_seed(0)
+    from hmdlib.geometry import so3
+
+    local = so3.exp(0.8 * torch.randn(12, 22, 3, generator=g, dtype=F64))
+    root = torch.randn(12, 3, generator=g, dtype=F64) + torch.tensor([0.0, 1.0, 0.0], dtype=F64)
+    poses = forward_kinematics(local, root)
+    path = write_bvh(tmp_path / "body.bvh", poses, 30.0, units=units, order=order)
+    position, angle = bvh_round_trip_error(path, poses, units)
+    assert position < 1e-5 and angle < 1e-5
+    R, p = read_bvh_joints(path, units)
+    assert p.shape == (12, 22, 3)
+    from hmdlib.data.bvh_parser import parse_bvh
+
+    data = parse_bvh(path)
+    assert data.fps == 30.0 and data.skeleton.names[0] == "pelvis"
+
+
+def test_stream_bodies_and_the_cli(unity_log, tiny_checkpoint, tmp_path, capsys):
+    log, _ = unity_log
+    path, model = tiny_checkpoint
+    frames = headset_input(log)
+    bodies = stream_bodies(model, frames)
+    assert bodies.shape == (frames.num_frames, 22, 4, 4) and torch.isfinite(bodies).all()
+    log_path = write_headset_log(tmp_path / "take.jsonl", log)
+    assert main([
+        "stream", str(log_path), "--checkpoint", str(path), "--out", str(tmp_path / "out" / "take"),
+    ]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    assert "75 frames at 30 Hz" in printed and "left 1" in printed
+    R, p = read_bvh_joints(tmp_path / "out" / "take.bvh")
+    assert np.abs(p - bodies[..., :3, 3].numpy()).max() < 1e-4
+    with np.load(tmp_path / "out" / "take.npz") as npz:
+        assert str(npz["format"]) == "hmdlib-stream-v1" and npz["global_poses"].shape == (75, 22, 4, 4)
+        assert npz["input_held"][:, 1].sum() == int(frames.held[:, 1].sum())
+        assert np.abs(npz["joint_positions"] - bodies[..., :3, 3].numpy()).max() < 1e-5
+
+
+def test_the_cli_on_the_example_log_and_its_errors(tiny_checkpoint, tmp_path, capsys):
+    path, _ = tiny_checkpoint
+    example = ROOT / "examples" / "headset_unity_90hz.csv"
+    out = tmp_path / "example"
+    assert (
+        main(["stream", str(example), "--checkpoint", str(path), "--out", str(out), "--bvh-units", "cm"]) == 0
+    )
+    assert (tmp_path / "example.bvh").stat().st_size > 0
+    assert (
+        main(["stream", str(example), "--checkpoint", str(path), "--convention", "vive", "--out", str(out)])
+        == 2
+    )
+    assert "unknown headset convention 'vive'" in capsys.readouterr().err
+    bad = tmp_path / "bad.csv"
+    text = example.read_text().splitlines()
+    lines = text[:5] + [text[6], text[5]] + text[7:]  # two samples swapped
+    bad.write_text("\n".join(lines) + "\n")
+    assert main(["stream", str(bad), "--checkpoint", str(path), "--out", str(out)]) == 2
+    assert "timestamps go backwards" in capsys.readouterr().err
+    assert read_headset_log(example).num_samples == 72
