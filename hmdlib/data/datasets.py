@@ -72,10 +72,11 @@ _CORE_MODULES = (
     "hmdlib.skeleton.kinematics",
     "hmdlib.geometry.se3",
 )
-_SYNTHETIC_MODULES = ("hmdlib.data.synthetic",)
-# datasets itself: resample() and the clip rules decide the real data's numbers (synthetic data is 30 Hz,
-# untouched by them, and keeps its key)
+# datasets itself: prepare_sequences and the manifest it writes (and, for real data, resample() and the
+# clip rules) decide the numbers of both kinds
+_SYNTHETIC_MODULES = ("hmdlib.data.synthetic", "hmdlib.data.datasets")
 _REAL_MODULES = (
+    "hmdlib.data.bvh_parser",
     "hmdlib.data.bvh",
     "hmdlib.data.amass",
     "hmdlib.data.retarget",
@@ -384,29 +385,40 @@ def prepare_cached(
     kind: a folder prefix (``"synthetic"``, ``"real"``); spec: JSON-able description of *everything* the
     data depend on (its SHA-256 is the key). A corrupt entry (truncated, hash mismatch, unreadable) is
     rebuilt and the reason recorded in ``manifest["log"]`` (and logged as a warning), never loaded.
+    Concurrent callers (threads or processes) for one entry build it once: the build runs under
+    :func:`hmdlib.data.cache.entry_lock`, and a caller that waited for it loads the entry it wrote.
     """
     key = cache.cache_key(spec)
     directory = cache.entry_dir(cache_dir, kind, key)
-    log = []
-    if use_cache and not rebuild:
-        try:
+    if not use_cache:
+        data = build()
+        manifest = {"key": key, "kind": kind, "spec": spec, **data.manifest}
+        return replace(data, manifest=manifest, manifest_hash=_manifest_hash(manifest))
+    if not rebuild:
+        try:  # the common case, without waiting for a lock
             payload, manifest = cache.load_entry(directory, key)
             return _from_payload(payload, manifest, directory)
-        except cache.CacheMiss as miss:
-            if miss.corrupt:
-                log.append(f"rebuilt: previous cache entry unusable: {miss.reason}")
-                logger.warning("hmdlib cache: %s; rebuilding", miss.reason)
-            else:
-                log.append(f"built: {miss.reason}")
-    elif rebuild:
-        log.append("rebuilt on request")
-    data = build()
-    manifest = {"key": key, "kind": kind, "spec": spec, **data.manifest}
-    manifest["log"] = log + manifest.get("log", [])
-    if not use_cache:
-        return replace(data, manifest=manifest, manifest_hash=_manifest_hash(manifest))
-    payload = {name: data.split(name).state_dict() for name in SPLITS}
-    manifest = cache.save_entry(directory, payload, manifest)
+        except cache.CacheMiss:
+            pass
+    with cache.entry_lock(directory):  # one builder per entry; the others wait here, then load its entry
+        log = []
+        if rebuild:
+            log.append("rebuilt on request")
+        else:
+            try:
+                payload, manifest = cache.load_entry(directory, key)
+                return _from_payload(payload, manifest, directory)
+            except cache.CacheMiss as miss:
+                if miss.corrupt:
+                    log.append(f"rebuilt: previous cache entry unusable: {miss.reason}")
+                    logger.warning("hmdlib cache: %s; rebuilding", miss.reason)
+                else:
+                    log.append(f"built: {miss.reason}")
+        data = build()
+        manifest = {"key": key, "kind": kind, "spec": spec, **data.manifest}
+        manifest["log"] = log + manifest.get("log", [])
+        payload = {name: data.split(name).state_dict() for name in SPLITS}
+        manifest = cache.save_entry(directory, payload, manifest)
     return replace(data, manifest=manifest, manifest_hash=_manifest_hash(manifest), cache_path=directory)
 
 

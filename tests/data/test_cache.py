@@ -1,7 +1,6 @@
 """The on-disk cache: reuse when nothing changed, rebuild when anything did, corrupt entries rebuilt."""
 
 import importlib.util
-import json
 import sys
 import types
 from pathlib import Path
@@ -18,6 +17,7 @@ from hmdlib.data.datasets import (
     prepare_synthetic,
 )
 from hmdlib.errors import ConfigError, MotionDataError
+from tests.data import _cache_builder
 from tests.data._toy_motion import toy_dataset
 
 
@@ -67,34 +67,121 @@ def test_reuse_and_rebuild(tmp_path, build_counter):
     assert not list(tmp_path.rglob("*.tmp"))  # atomic writes leave no temp files
 
 
-@pytest.mark.parametrize("damage", ["truncate", "flip", "manifest", "missing"])
+@pytest.mark.parametrize("damage", ["truncate", "flip", "seal", "foreign", "empty"])
 def test_corrupt_entry_is_rebuilt(tmp_path, build_counter, damage, caplog):
     build, calls = build_counter
     spec = {"what": "toy"}
     good = prepare_cached("toy", spec, build, tmp_path)
-    data_file, manifest_file = good.cache_path / "data.pt", good.cache_path / "manifest.json"
+    data_file = good.cache_path / "data.pt"
+    assert sorted(p.name for p in good.cache_path.iterdir()) == ["data.pt"]  # manifest and data: one file
+    raw = data_file.read_bytes()
     if damage == "truncate":
-        data_file.write_bytes(data_file.read_bytes()[: data_file.stat().st_size // 2])
+        data_file.write_bytes(raw[: len(raw) // 2])
         expected = "truncated"
     elif damage == "flip":  # same size, different bytes: only the content hash can tell
-        raw = bytearray(data_file.read_bytes())
-        raw[len(raw) // 2] ^= 0xFF
-        data_file.write_bytes(bytes(raw))
-        expected = "hash"
-    elif damage == "manifest":
-        manifest_file.write_text("{not json")
-        expected = "unreadable manifest"
+        flipped = bytearray(raw)
+        flipped[len(raw) // 2] ^= 0xFF
+        data_file.write_bytes(bytes(flipped))
+        expected = "does not match"
+    elif damage == "seal":  # the digest itself
+        data_file.write_bytes(raw[:-1] + (b"0" if raw[-1:] != b"0" else b"1"))
+        expected = "does not match"
+    elif damage == "foreign":  # another entry's intact file in this entry's place
+        other = prepare_cached("toy", {"what": "other"}, build, tmp_path)
+        data_file.write_bytes((other.cache_path / "data.pt").read_bytes())
+        calls.pop()
+        expected = "key mismatch"
     else:
-        data_file.unlink()
-        expected = "missing"
+        data_file.write_bytes(b"")
+        expected = "truncated"
     with caplog.at_level("WARNING", logger="hmdlib.data.datasets"):
         again = prepare_cached("toy", spec, build, tmp_path)
     assert not again.from_cache and len(calls) == 2
     assert any(expected in line and line.startswith("rebuilt") for line in again.manifest["log"])
     assert expected in caplog.text
     _same_data(good, again)
-    assert prepare_cached("toy", spec, build, tmp_path).from_cache  # and the rebuilt entry is reused
-    assert json.loads(manifest_file.read_text())["data_file"]["bytes"] == data_file.stat().st_size
+    reloaded = prepare_cached("toy", spec, build, tmp_path)
+    assert reloaded.from_cache and len(calls) == 2  # and the rebuilt entry is reused
+    assert reloaded.manifest["data_file"]["bytes"] == data_file.stat().st_size
+    assert reloaded.manifest["data_file"] == again.manifest["data_file"]
+
+
+def test_entry_bytes_are_deterministic(tmp_path):
+    """Equal content gives equal bytes: a rebuild writes the same file (the manifest's creation time is the
+    file's mtime, not in its bytes). Across processes: test_concurrent_builders_of_one_entry_build_it_once."""
+
+    def build():
+        return prepare_sequences(toy_dataset((100, 110, 120, 130)))
+
+    first = prepare_cached("toy", _cache_builder.SPEC, build, tmp_path)
+    path = first.cache_path / "data.pt"
+    raw = path.read_bytes()
+    path.unlink()
+    again = prepare_cached("toy", _cache_builder.SPEC, build, tmp_path)
+    assert path.read_bytes() == raw and again.manifest["created"] and first.manifest["created"]
+    loaded = prepare_cached("toy", _cache_builder.SPEC, build, tmp_path)
+    assert loaded.from_cache and loaded.manifest_hash == first.manifest_hash
+    assert loaded.manifest["created"] >= first.manifest["created"][:16]
+
+
+def test_concurrent_builders_of_one_entry_build_it_once(tmp_path):
+    """Two processes (spawned interpreters) ask for the same absent entry at once: one builds it (under the
+    entry's lock), the other waits and loads it; every load succeeds, all with the same data (issue 11: two builders both built,
+    and concurrent loads saw a false "corrupt")."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    n = 2  # three show the same (tried); each spawned interpreter imports torch, about 15 s on 2 busy cores
+    results, barrier = ctx.Queue(), ctx.Barrier(n)
+    log = tmp_path / "builds.txt"
+    workers = [
+        ctx.Process(target=_cache_builder.build_or_load, args=(str(tmp_path / "cache"), str(log), barrier, results, r))
+        for r in range(n)
+    ]  # fmt: skip
+    for w in workers:
+        w.start()
+    outcomes = sorted(results.get(timeout=300) for _ in range(n))
+    for w in workers:
+        w.join(60)
+    assert all(o[1] == "ok" for o in outcomes), outcomes
+    assert len(log.read_text().split()) == 1  # built once
+    assert sorted(o[2] for o in outcomes) == [False] + [True] * (n - 1)  # one built, the other loaded it
+    assert len({o[3] for o in outcomes}) == 1 and len({o[4] for o in outcomes}) == 1
+    assert not any("rebuilt" in line for o in outcomes for line in o[5])
+    assert [p.name for p in (tmp_path / "cache" / "prepared").iterdir() if p.suffix == ".lock"]
+    # and a build in this process writes the spawned builder's file byte for byte (deterministic bytes)
+    path = next((tmp_path / "cache").rglob("data.pt"))
+    raw = path.read_bytes()
+    path.unlink()
+    here = prepare_cached(
+        "toy",
+        _cache_builder.SPEC,
+        lambda: prepare_sequences(toy_dataset((100, 110, 120, 130))),
+        tmp_path / "cache",
+    )
+    assert not here.from_cache and path.read_bytes() == raw and here.manifest_hash == outcomes[0][3]
+
+
+@pytest.mark.slow
+def test_loads_never_see_a_half_written_entry_while_it_is_rebuilt(tmp_path):
+    """One process rebuilds an entry six times while two others load it in a loop: no load ever finds it
+    half written or mismatched (one atomic file). Slow: three spawned interpreters (about a minute here)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    results, barrier = ctx.Queue(), ctx.Barrier(3)
+    workers = [
+        ctx.Process(target=_cache_builder.read_while_rebuilt, args=(str(tmp_path), barrier, results, r, 6))
+        for r in range(3)
+    ]
+    for w in workers:
+        w.start()
+    outcomes = sorted(results.get(timeout=300) for _ in range(3))
+    for w in workers:
+        w.join(60)
+    assert outcomes[0][1] == 6
+    assert all(o[2] == [] for o in outcomes), outcomes  # no load ever found a corrupt entry
+    assert sum(o[1] for o in outcomes[1:]) > 0
 
 
 def test_no_cache_mode_writes_nothing(tmp_path, build_counter):
