@@ -68,3 +68,32 @@ def test_bad_input_exits_with_message(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["data", "synthetic", "--frame", "camera"])
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_import_names_every_dropped_clip_and_every_skipped_file(tmp_path, capsys):
+    """hmd data import of a folder: each clip shorter than L_test and each file that cannot be read is named
+    in the output (with its length or reason), not only counted; from the cache too."""
+    from tests.data._bvh_synth import smpl_bvh
+    from tests.data.test_amass import write_amass
+
+    folder = tmp_path / "clips"
+    folder.mkdir()
+    write_amass(folder / "long.npz", T=400, fps=120.0)
+    write_amass(folder / "short.npz", T=100, fps=120.0, seed=2)  # 25 frames at 30 Hz
+    smpl_bvh(folder / "tiny.bvh", num_frames=5)  # no joint map fits: skipped, named
+    (folder / "dup.bvh").write_text(
+        (folder / "tiny.bvh").read_text().replace("JOINT left_hip", "JOINT pelvis")
+    )
+    args = ["data", "import", str(folder), "--cache-dir", str(tmp_path / "cache"), "--workers", "1"]
+    for origin in ("built", "loaded from cache"):
+        assert main(args) == 0
+        out = capsys.readouterr().out
+        assert origin in out
+        assert (
+            f"note: dropped {folder / 'short.npz'} (short): 25 frames at 30 Hz (~100 at 120 Hz in the source)"
+            in out
+        )
+        assert "skipped 2 file(s):" in out
+        assert f"{folder / 'dup.bvh'}: MotionDataError: {folder / 'dup.bvh'}: line " in out
+        assert "joint name 'pelvis' repeats (first on line 2)" in out
+        assert f"{folder / 'tiny.bvh'}: MotionDataError" in out and "no joint map fits" in out
