@@ -21,7 +21,7 @@ import contextlib
 import logging
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import emcee
@@ -75,6 +75,11 @@ class MCMCResult:
 
     ArviZ: :meth:`to_inference_data` (the post-burn-in, thinned draws, one ArviZ chain per walker or chain)
     and :meth:`diagnostics` (rank-normalised R-hat, bulk and tail ESS, MCSE of the mean and sd).
+
+    Stored: :meth:`compact` keeps only the kept draws (``chain[burn_in::thin]``; ``chain_stride`` = ``thin``
+    says that chain rows are that many steps apart, and the autocorrelation fields still describe the whole
+    run); :meth:`state_dict` / :meth:`from_state_dict` turn it into tensors and back (``torch.save`` /
+    ``torch.load(weights_only=True)``).
     """
 
     chain: np.ndarray
@@ -94,9 +99,11 @@ class MCMCResult:
     chains_independent: bool = False
     sample_stats: Mapping[str, np.ndarray] = field(default_factory=dict)
     adaptation: Mapping[str, np.ndarray] = field(default_factory=dict)
+    chain_stride: int = 1
 
     @property
     def num_steps(self) -> int:
+        """Rows of :attr:`chain`: the run's steps, or its kept steps after :meth:`compact`."""
         return int(self.chain.shape[0])
 
     @property
@@ -134,6 +141,86 @@ class MCMCResult:
             "thin": int(self.thin),
         }
         return to_inference_data(self.kept_chains(), sample_stats=stats, var_name=var_name, attrs=attrs)
+
+    def compact(self) -> MCMCResult:
+        """The same result holding only the kept draws: ``chain`` and ``log_prob`` become
+        ``chain[burn_in::thin]`` (``burn_in = 0``, ``thin = 1``, ``chain_stride = thin``); ``samples``,
+        :meth:`kept_chains`, :meth:`to_inference_data` and :meth:`diagnostics` are unchanged, and
+        ``autocorr_time``, ``effective_sample_size`` and the acceptance still describe the full run (they
+        cannot be recomputed from the thinned chain). A compact result is compact already."""
+        if self.burn_in == 0 and self.thin == 1:
+            return self
+        kept = slice(self.burn_in, None, self.thin)
+        return replace(
+            self,
+            chain=self.chain[kept],
+            log_prob=self.log_prob[kept],
+            sample_stats={k: np.asarray(v)[kept] for k, v in self.sample_stats.items()},
+            burn_in=0,
+            thin=1,
+            chain_stride=self.chain_stride * self.thin,
+        )
+
+    _ARRAYS = (
+        "chain",
+        "log_prob",
+        "acceptance_fraction",
+        "autocorr_time",
+        "effective_sample_size",
+    )
+    _SCALARS = (
+        "autocorr_reliable",
+        "burn_in",
+        "thin",
+        "sampler",
+        "num_log_prob_evaluations",
+        "num_gradient_evaluations",
+        "chains_independent",
+        "chain_stride",
+    )
+
+    def state_dict(self, chain_dtype: torch.dtype = torch.float64) -> dict:
+        """Tensors, numbers and strings only (loadable with ``torch.load(weights_only=True)``); ``samples`` are
+        not stored (they are ``chain[burn_in::thin]``). chain_dtype: the chain's (``torch.float32`` halves the
+        file; the log densities stay float64)."""
+        arrays = {k: torch.from_numpy(np.ascontiguousarray(getattr(self, k))) for k in self._ARRAYS}
+        arrays["chain"] = arrays["chain"].to(chain_dtype)
+        return {
+            **arrays,
+            **{k: getattr(self, k) for k in self._SCALARS},
+            "warnings": list(self.warnings),
+            "sample_stats": {
+                k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self.sample_stats.items()
+            },
+            "adaptation": {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self.adaptation.items()},
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping) -> MCMCResult:
+        """The inverse of :meth:`state_dict`. Raises InferenceInputError when a field is missing or the
+        arrays' shapes disagree."""
+        missing = [k for k in (*cls._ARRAYS, *cls._SCALARS) if k not in state]
+        if missing:
+            raise InferenceInputError(f"MCMC result state: missing {', '.join(missing)}")
+
+        def array(v):
+            return v.numpy() if isinstance(v, Tensor) else np.asarray(v)
+
+        chain, log_prob = array(state["chain"]), array(state["log_prob"])
+        if chain.ndim != 3 or log_prob.shape != chain.shape[:2]:
+            raise InferenceInputError(
+                f"MCMC result state: chain {chain.shape} and log_prob {log_prob.shape} do not match"
+            )
+        kept = slice(state["burn_in"], None, state["thin"])
+        return cls(
+            **{k: array(state[k]) for k in cls._ARRAYS},
+            samples=chain[kept].reshape(-1, chain.shape[-1]),
+            samples_log_prob=log_prob[kept].reshape(-1),
+            **{k: state[k] for k in cls._SCALARS},
+            warnings=tuple(state.get("warnings", ())),
+            sample_stats={k: array(v) for k, v in state.get("sample_stats", {}).items()},
+            adaptation={k: array(v) for k, v in state.get("adaptation", {}).items()},
+        )
 
     def diagnostics(self) -> dict[str, np.ndarray]:
         """ArviZ's diagnostics of the kept draws, each (d,): ``rhat`` (rank-normalised split R-hat,

@@ -112,3 +112,34 @@ def test_initialisation_helpers():
     np.testing.assert_allclose(ball.std(0), 0.01, rtol=0.1)
     with pytest.raises(InferenceInputError, match="num_walkers"):
         initial_from_samples(q, 41, rng)
+
+
+def test_a_compact_result_keeps_the_draws_and_the_full_run_diagnostics(tmp_path):
+    import torch
+
+    from hmdlib.inference import MCMCResult
+
+    full = run_emcee(gaussian_log_prob, start(), num_steps=600, burn_in=100, thin=5, seed=3)
+    small = full.compact()
+    assert small.chain.shape == (100, 16, 3) and small.chain_stride == 5 and small.compact() is small
+    np.testing.assert_array_equal(small.samples, full.samples)
+    np.testing.assert_array_equal(small.kept_chains(), full.kept_chains())
+    np.testing.assert_array_equal(small.autocorr_time, full.autocorr_time)  # of the full run, not re-estimated
+    np.testing.assert_array_equal(small.diagnostics()["rhat"], full.diagnostics()["rhat"])
+    assert small.to_inference_data().posterior["z"].shape == full.to_inference_data().posterior["z"].shape
+
+    torch.save(small.state_dict(), tmp_path / "r.pt")
+    back = MCMCResult.from_state_dict(torch.load(tmp_path / "r.pt", weights_only=True))
+    np.testing.assert_array_equal(back.samples, full.samples)
+    np.testing.assert_array_equal(back.samples_log_prob, full.samples_log_prob)
+    assert back.chain_stride == 5 and back.autocorr_reliable == full.autocorr_reliable
+    half = MCMCResult.from_state_dict(small.state_dict(chain_dtype=torch.float32))
+    assert half.chain.dtype == np.float32 and half.log_prob.dtype == np.float64
+    state = small.state_dict()
+    del state["thin"]
+    with pytest.raises(InferenceInputError, match="missing thin"):
+        MCMCResult.from_state_dict(state)
+    state = small.state_dict()
+    state["log_prob"] = state["log_prob"][1:]
+    with pytest.raises(InferenceInputError, match="do not match"):
+        MCMCResult.from_state_dict(state)
