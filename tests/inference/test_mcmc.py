@@ -124,7 +124,8 @@ def test_a_compact_result_keeps_the_draws_and_the_full_run_diagnostics(tmp_path)
     assert small.chain.shape == (100, 16, 3) and small.chain_stride == 5 and small.compact() is small
     np.testing.assert_array_equal(small.samples, full.samples)
     np.testing.assert_array_equal(small.kept_chains(), full.kept_chains())
-    np.testing.assert_array_equal(small.autocorr_time, full.autocorr_time)  # of the full run, not re-estimated
+    # the full run's, not re-estimated from the kept draws
+    np.testing.assert_array_equal(small.autocorr_time, full.autocorr_time)
     np.testing.assert_array_equal(small.diagnostics()["rhat"], full.diagnostics()["rhat"])
     assert small.to_inference_data().posterior["z"].shape == full.to_inference_data().posterior["z"].shape
 
