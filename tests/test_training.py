@@ -540,3 +540,14 @@ def test_recalibration_recipe_runs_from_the_cli(tmp_path, capsys):
     wrong = [*smoke, "--set", "setting=4", "--set", f'decoder_checkpoint="{m2 / CHECKPOINT_NAME}"']
     assert hmd_main([*wrong, "--run-dir", str(tmp_path / "wrong")]) == 2
     assert "expected setting 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("label", ["../../x", "a/b", "", ".."])
+def test_cli_evaluate_label_is_one_path_component(label, capsys):
+    """hmd evaluate writes runs/evaluation/<label>.json: a label leading out of that folder is a usage error
+    (exit 2, the option and the defect named) before anything is computed."""
+    with pytest.raises(SystemExit) as err:
+        hmd_main(["evaluate", "--baseline", "mean", "--label", label])
+    assert err.value.code == 2
+    message = capsys.readouterr().err
+    assert "argument --label: name" in message and repr(label) in message

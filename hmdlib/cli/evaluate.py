@@ -31,7 +31,7 @@ import datetime
 from pathlib import Path
 
 from hmdlib.atomic_write import atomic_write_json
-from hmdlib.cli.options import add_cache_dir_option, add_start_frame_option, add_subcommand
+from hmdlib.cli.options import add_cache_dir_option, add_start_frame_option, add_subcommand, path_name
 from hmdlib.errors import ConfigError
 
 
@@ -108,7 +108,10 @@ def add_parser(subparsers) -> None:
     )
     add_start_frame_option(p)
     p.add_argument(
-        "--label", default=None, help="name of this result (default: from the checkpoint/baseline)"
+        "--label",
+        type=path_name,
+        default=None,
+        help="name of this result (default: from the checkpoint/baseline)",
     )
     p.add_argument(
         "--output", type=Path, default=None, help="JSON file (default: runs/evaluation/<label>.json)"

@@ -40,3 +40,16 @@ def add_start_frame_option(parser: argparse.ArgumentParser) -> None:
         default=0,
         help="leave the first frames of each test window out (default 0)",
     )
+
+
+def path_name(text: str) -> str:
+    """``type=`` of an option whose value becomes a file or folder name (``hmd evaluate --label``): one path
+    component (:func:`hmdlib.training.config.check_path_name`: no separator, no ``..``, not empty), so the
+    output lands in the folder meant; anything else is a usage error naming the option."""
+    from hmdlib.errors import ConfigError
+    from hmdlib.training.config import check_path_name
+
+    try:
+        return check_path_name(text, "name")
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
