@@ -11,7 +11,7 @@ frame); the exported body is then in front of the origin, facing +Z, as an SMPL 
 **Floor.** Heights are not indifferent: the models read them. ``floor_height`` is the floor's y in the
 device's world after the change of basis (0 for an OpenXR ``STAGE`` space, Unity's ``Floor`` tracking
 origin, or a log made here); with a ``LOCAL``/eye-level space give ``head_height`` instead, the standing
-height of the user's head joint (the SMPL mean body's is 1.55 m with the default offsets), and the floor
+height of the user's head joint (the SMPL mean body's is 1.49 m: :data:`SMPL_HEAD_HEIGHT`), and the floor
 is put that far below the mean head height of the first ``seconds``. The calibration subtracts it.
 
 ``C = [[R_y(-psi), -R_y(-psi) o], [0, 1]]``, ``o = (x_0, floor, z_0)``: world poses ``T`` become ``C T``.
@@ -51,8 +51,9 @@ CALIBRATION_SECONDS = 0.5
 MAX_HEAD_GAP = 0.25
 """Seconds: the longest head loss that is held; a longer one is an error."""
 
-SMPL_HEAD_HEIGHT = 1.55
-"""Metres: the head joint's height above the soles of the SMPL mean body standing (about; for docs)."""
+SMPL_HEAD_HEIGHT = 1.49
+"""Metres: the head joint's height above the floor of the SMPL mean body standing (the synthetic world's
+``stand``: 1.489 m), a ``head_height`` for a user of that size."""
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ import torch
 
 from hmdlib.atomic_write import atomic_open, atomic_write_text
 from hmdlib.errors import ConfigError
+from hmdlib.geometry import so3
 from hmdlib.headset.errors import HeadsetInputError
 from hmdlib.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, Skeleton, global_to_local_rotations
 
@@ -157,9 +158,8 @@ def bvh_round_trip_error(path: str | Path, global_poses, units: str = "m") -> tu
     if R.shape[0] != poses.shape[0]:
         raise HeadsetInputError(f"{path}: {R.shape[0]} frames, the poses have {poses.shape[0]}")
     position = float(np.abs(p - poses[..., :3, 3].numpy()).max())
-    rel = torch.from_numpy(R).transpose(-1, -2) @ poses[..., :3, :3]
-    cos = ((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-    return position, float(torch.arccos(cos).max())
+    angle = so3.geodesic_angle(torch.from_numpy(R), poses[..., :3, :3])
+    return position, float(angle.max())
 
 
 def write_stream_npz(path: str | Path, global_poses, fps: float, **extra) -> Path:

@@ -11,8 +11,9 @@ and a joint gives back the tracker by ``T_joint @ O^-1`` (used to make device lo
 The defaults (:data:`DEFAULT_OFFSETS`), our estimates, not measured on a device:
 
 * **Head**: the view axes of OpenXR and Unity, converted, are already the SMPL head axes (+X left, +Y up,
-  +Z forward): ``R_O = I``. The SMPL head joint (top of the neck) is about 9 cm behind and 5 cm below the
-  eyes on the SMPL mean body (eye height about 1.60 m for its 1.72 m), so ``t_O = (0, -0.05, -0.09)``.
+  +Z forward): ``R_O = I``. The SMPL head joint (at the top of the neck, 1.49 m above the floor for the
+  SMPL mean body standing in the synthetic world) is about 9 cm behind and 5 cm below the eyes (our
+  estimate from adult head proportions), so ``t_O = (0, -0.05, -0.09)``.
 * **Hands**: the OpenXR grip pose (also WebXR's ``gripSpace``, Unity OpenXR's ``devicePose``/``gripPose``
   with its z flip) is defined by the hand, not the controller model: origin at the centroid of the closed
   fist, +X normal to the palm (out of the palm for the left hand, out of the back of the hand for the right
