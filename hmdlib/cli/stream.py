@@ -2,7 +2,7 @@
 
     hmd stream LOG.csv --checkpoint runs/streaming_model4/checkpoint.pt      # writes LOG.bvh and LOG.npz
     hmd stream LOG.jsonl --model model2 --convention openxr --out build/take1
-    hmd stream LOG.csv --model model4 --head-height 1.55 --bvh-units cm
+    hmd stream LOG.csv --model model4 --head-height 1.49 --bvh-units cm
 
 LOG is a CSV or JSON-lines headset log (docs/headset.md): time, head, left and right hand as position +
 quaternion (x, y, z, w) and a validity flag each, in the OpenXR, Unity or hmdlib convention (--convention,
@@ -137,7 +137,9 @@ def run(args) -> int:
     if frame == "pelvis":
         print(
             f"note: {what} was trained in the pelvis frame; a headset has no pelvis, so it is streamed in the "
-            "head's frame (an approximation; models trained in the headset frame, configs/streaming, are exact)",
+            "head's frame, an approximation that costs accuracy (course model2 on the synthetic world: MPJPE "
+            "7-10 cm against 1.5-1.8 cm given the true pelvis, docs/headset.md); train a headset-frame model "
+            '(frame = "headset", e.g. configs/streaming) for a real stream',
             file=sys.stderr,
         )
     bodies = stream_bodies(model, frames, frame=frame, jit=args.jit)
