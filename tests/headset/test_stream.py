@@ -130,6 +130,7 @@ def test_stream_bodies_and_the_cli(unity_log, tiny_checkpoint, tmp_path, capsys)
     frames = headset_input(log)
     bodies = stream_bodies(model, frames)
     assert bodies.shape == (frames.num_frames, 22, 4, 4) and torch.isfinite(bodies).all()
+    assert torch.allclose(stream_bodies(model, frames, jit=True), bodies, atol=1e-4)
     log_path = write_headset_log(tmp_path / "take.jsonl", log)
     assert main([
         "stream", str(log_path), "--checkpoint", str(path), "--out", str(tmp_path / "out" / "take"),
@@ -164,3 +165,16 @@ def test_the_cli_on_the_example_log_and_its_errors(tiny_checkpoint, tmp_path, ca
     assert main(["stream", str(bad), "--checkpoint", str(path), "--out", str(out)]) == 2
     assert "timestamps go backwards" in capsys.readouterr().err
     assert read_headset_log(example).num_samples == 72
+
+
+@pytest.mark.slow
+def test_the_cli_with_a_shipped_course_model(tmp_path, capsys):
+    """``hmd stream --model model2``: a shipped (pelvis-frame) course model, with the note that says so
+    (about 2 minutes on the 2-core machine: the course world is built or read from the cache)."""
+    example = ROOT / "examples" / "headset_unity_90hz.csv"
+    assert main(["stream", str(example), "--model", "model2", "--out", str(tmp_path / "m2")]) == 0
+    captured = capsys.readouterr()
+    assert "trained in the pelvis frame" in captured.err
+    assert "24 frames at 30 Hz" in captured.out
+    R, p = read_bvh_joints(tmp_path / "m2.bvh")
+    assert p.shape == (24, 22, 3) and np.isfinite(p).all()
