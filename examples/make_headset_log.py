@@ -38,7 +38,12 @@ def main() -> None:
     else:
         from hmdlib.data.synthetic import generate_sequence
 
-        sequence = generate_sequence(args.seconds, args.seed, fps=120.0, activities=["walk", "wave:left"])
+        # a short clip of a longer sequence: the generator's activities need seconds to unfold and blend
+        start = 1.0
+        whole = generate_sequence(
+            max(args.seconds, 4.0) + start, args.seed, fps=120.0, activities=["walk", "wave:left"]
+        )
+        sequence = whole.slice(int(start * 120), int((start + args.seconds) * 120) + 1)
     dropout = tuple(args.dropout) if args.dropout else (0.4 * sequence.duration, 0.55 * sequence.duration)
     log = device_log_from_motion(
         sequence, args.convention, args.rate, args.jitter, dropouts=(("left", *dropout),), seed=args.seed

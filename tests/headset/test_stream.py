@@ -164,7 +164,7 @@ def test_the_cli_on_the_example_log_and_its_errors(tiny_checkpoint, tmp_path, ca
     bad.write_text("\n".join(lines) + "\n")
     assert main(["stream", str(bad), "--checkpoint", str(path), "--out", str(out)]) == 2
     assert "timestamps go backwards" in capsys.readouterr().err
-    assert read_headset_log(example).num_samples == 72
+    assert read_headset_log(example).num_samples == 73
 
 
 @pytest.mark.slow
@@ -175,6 +175,6 @@ def test_the_cli_with_a_shipped_course_model(tmp_path, capsys):
     assert main(["stream", str(example), "--model", "model2", "--out", str(tmp_path / "m2")]) == 0
     captured = capsys.readouterr()
     assert "trained in the pelvis frame" in captured.err
-    assert "24 frames at 30 Hz" in captured.out
+    assert "25 frames at 30 Hz" in captured.out
     R, p = read_bvh_joints(tmp_path / "m2.bvh")
-    assert p.shape == (24, 22, 3) and np.isfinite(p).all()
+    assert p.shape == (25, 22, 3) and np.isfinite(p).all()
