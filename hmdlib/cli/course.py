@@ -4,6 +4,7 @@
     hmd course train [NAME ...] [--out DIR]  # the committed recipe: train (resumable) and export
     hmd course export [NAME ...]             # export finished training runs again (no training)
     hmd course check [NAME ...] [--full]     # reload each shipped model and recompute its metrics
+    hmd course mcmc [INPUT ...] [--out DIR]  # notebook 05's converged MCMC chains on the shipped models
 
 ``train`` trains into ``<cache>/course-train/<name>`` (an interrupted run continues where it stopped) and
 exports to ``hmdlib/course/weights`` (or ``--out``). Runs that freeze model 0's decoder are ordered after
@@ -40,6 +41,13 @@ def add_parser(subparsers) -> None:
     c.add_argument("--cache-dir", type=Path, default=None)
     c.add_argument("--full", action="store_true", help="recompute the metrics on all test windows (slower)")
     c.set_defaults(func=run_check)
+    m = sub.add_parser("mcmc", help="run notebook 05's MCMC chains on the shipped models and ship them")
+    m.add_argument("names", nargs="*", help="inputs (default: ambiguous unambiguous)")
+    m.add_argument("--out", type=Path, default=None, help="export folder (default: the package's weights)")
+    m.add_argument("--cache-dir", type=Path, default=None)
+    m.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the decoder is small)")
+    m.add_argument("--progress", action="store_true", help="emcee's progress bars on stderr")
+    m.set_defaults(func=run_mcmc)
     ls = sub.add_parser("list", help="list the shipped models")
     ls.set_defaults(func=run_list)
 
@@ -66,6 +74,22 @@ def run_export(args) -> int:
     torch.set_num_threads(max(1, args.threads))
     export_course(
         args.names or None, args.out, args.cache_dir, on_done=lambda n, s: print(f"{n}: exported ({s:.0f} s)")
+    )
+    return 0
+
+
+def run_mcmc(args) -> int:
+    import torch
+
+    from hmdlib.course.chains import train_chains
+
+    torch.set_num_threads(max(1, args.threads))
+    train_chains(
+        args.names or None,
+        args.out,
+        args.cache_dir,
+        progress=args.progress,
+        on_done=lambda n, s: print(f"{n}: chains exported ({s:.0f} s)", flush=True),
     )
     return 0
 

@@ -1,9 +1,11 @@
 """The course's models: trained once by a committed recipe, shipped as package data, loaded by the notebooks.
 
 :mod:`hmdlib.course.recipe` says what is trained and how (``hmd course train``);
-:mod:`hmdlib.course.shipped` is the file format, verified on every load.
+:mod:`hmdlib.course.shipped` is the file format, verified on every load; :mod:`hmdlib.course.chains` the
+converged MCMC chains of notebook 05 (``hmd course mcmc``), shipped and verified the same way.
 """
 
+from hmdlib.course.chains import MCMC_INPUTS, MCMC_SETTINGS, load_chains, log_target_mismatch, mcmc_inputs
 from hmdlib.course.loading import (
     CourseModels,
     check_shipped,
@@ -37,6 +39,8 @@ __all__ = [
     "BETAS",
     "BETAS_BEYOND",
     "CONFIG_DIR",
+    "MCMC_INPUTS",
+    "MCMC_SETTINGS",
     "MLP_OPTIONS",
     "WEIGHTS_DIR",
     "WORLDS",
@@ -47,7 +51,10 @@ __all__ = [
     "check_shipped",
     "check_world",
     "course_metrics",
+    "load_chains",
     "load_course",
+    "log_target_mismatch",
+    "mcmc_inputs",
     "load_course_model",
     "read_manifest",
     "shipped_names",

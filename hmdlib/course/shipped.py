@@ -167,7 +167,13 @@ def write_shipped(
     blob = {"format": SHIPPED_FORMAT, "name": name, "kind": kind, "state": state, **payload}
     with atomic_open(weights) as fh:
         torch.save(blob, fh)
-    manifest = {"format": SHIPPED_FORMAT, "name": name, "kind": kind, **manifest, "sha256": file_sha256(weights)}
+    manifest = {
+        "format": SHIPPED_FORMAT,
+        "name": name,
+        "kind": kind,
+        **manifest,
+        "sha256": file_sha256(weights),
+    }
     text = json.dumps(manifest, indent=1, sort_keys=True, default=float) + "\n"
     return weights, atomic_write_text(out_dir / f"{name}.json", text)
 

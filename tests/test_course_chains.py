@@ -1,0 +1,118 @@
+"""Notebook 05's shipped MCMC chains: converged, run on the shipped models at this world's inputs, verified on load."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from hmdlib.course import (
+    MCMC_INPUTS,
+    WEIGHTS_DIR,
+    CourseModelError,
+    course_world,
+    load_chains,
+    load_course_model,
+    log_target_mismatch,
+    mcmc_inputs,
+)
+from hmdlib.course.chains import MCMC_SETTINGS, train_chains
+from hmdlib.errors import ConfigError
+from hmdlib.inference import HeadHandsLatentPosterior, arviz_diagnostics, split_rhat
+
+TINY = {"num_steps": 120, "burn_in": 20, "thin": 10}
+
+
+@pytest.fixture(scope="module")
+def world():
+    return course_world("course")
+
+
+@pytest.fixture(scope="module")
+def model3(world):
+    return load_course_model("model3", world)
+
+
+def _target(model, mcmc_input):
+    return HeadHandsLatentPosterior(model.decode, mcmc_input.observed, model.latent_dim)
+
+
+def test_the_inputs_are_a_high_kick_and_a_planted_crouch(world):
+    inputs = mcmc_inputs(world)
+    assert set(inputs) == set(MCMC_INPUTS)
+    kick, crouch = inputs["ambiguous"], inputs["unambiguous"]
+    assert kick.activity == "kick" and abs(kick.foot_gap - 0.30) < 0.02
+    assert crouch.activity == "crouch" and crouch.foot_gap < 0.02
+    for x in inputs.values():
+        assert x.frame >= 15 and x.observed.shape == (3, 4, 4)
+        assert torch.equal(x.observed, x.truth[[15, 20, 21]])
+
+
+@pytest.mark.parametrize("name", MCMC_INPUTS)
+def test_the_shipped_chains_are_converged_and_belong_to_the_shipped_target(name, world, model3):
+    (runs,) = load_chains(world, [name]).values()
+    assert len(runs) == MCMC_SETTINGS["num_runs"] >= 2
+    for r in runs:
+        assert r.autocorr_reliable  # more than 50 tau after the burn-in, measured on the full run
+        assert r.chain_stride == MCMC_SETTINGS["thin"]
+        assert 0.08 < r.acceptance_fraction.mean() < 0.5
+        assert len(r.samples) == MCMC_SETTINGS["num_walkers"] * len(
+            range(MCMC_SETTINGS["burn_in"], MCMC_SETTINGS["num_steps"], MCMC_SETTINGS["thin"])
+        )
+    draws = np.stack([r.samples for r in runs])  # independent runs as chains
+    assert split_rhat(draws).max() < 1.01
+    assert arviz_diagnostics(draws)["rhat"].max() < 1.01
+    # the stored log densities are this machine's target at the stored draws
+    assert log_target_mismatch(runs, _target(model3, mcmc_inputs(world)[name])) < 0.01
+
+
+def test_the_recipe_writes_chains_that_load_and_are_checked(tmp_path, world, model3):
+    for f in WEIGHTS_DIR.glob("model[03].*"):  # the models the chains name, as shipped
+        shutil.copy(f, tmp_path)
+    train_chains(["ambiguous"], tmp_path, settings=TINY)
+    (runs,) = load_chains(world, ["ambiguous"], folder=tmp_path).values()
+    assert [len(r.samples) for r in runs] == [32 * 10] * 2
+    assert log_target_mismatch(runs, _target(model3, mcmc_inputs(world)["ambiguous"])) < 0.01
+    # the same recipe run live: the same draws (the shipped chain is float32)
+    live = load_chains(world, ["ambiguous"], run=True, start_model=model3, settings=TINY)["ambiguous"]
+    for a, b in zip(runs, live, strict=True):
+        np.testing.assert_allclose(a.samples, b.samples, rtol=0, atol=1e-5)
+        np.testing.assert_array_equal(a.samples_log_prob, b.samples_log_prob)
+
+    manifest_path = tmp_path / "mcmc_ambiguous.json"
+    manifest = json.loads(manifest_path.read_text())
+
+    def rewritten(change):
+        m = json.loads(json.dumps(manifest))
+        change(m)
+        manifest_path.write_text(json.dumps(m))
+
+    rewritten(lambda m: m["models_sha256"].update(decoder="0" * 64))
+    with pytest.raises(CourseModelError, match="other models"):
+        load_chains(world, ["ambiguous"], folder=tmp_path)
+    rewritten(lambda m: m["input"].update(frame=m["input"]["frame"] - 1))
+    with pytest.raises(CourseModelError, match="rerun them"):
+        load_chains(world, ["ambiguous"], folder=tmp_path)
+    rewritten(lambda m: m["input"]["observed"][0][0].__setitem__(3, m["input"]["observed"][0][0][3] + 1e-3))
+    with pytest.raises(CourseModelError, match="head and hands differ"):
+        load_chains(world, ["ambiguous"], folder=tmp_path)
+    manifest_path.write_text(json.dumps(manifest))
+    blob = bytearray((tmp_path / "mcmc_ambiguous.pt").read_bytes())
+    blob[len(blob) // 2] ^= 0x01
+    (tmp_path / "mcmc_ambiguous.pt").write_bytes(bytes(blob))
+    with pytest.raises(CourseModelError, match="does not match its manifest"):
+        load_chains(world, ["ambiguous"], folder=tmp_path)
+
+
+def test_bad_settings_and_inputs_are_clear_errors(tmp_path, world):
+    with pytest.raises(ConfigError, match="unknown keys"):
+        train_chains(["ambiguous"], tmp_path, settings={"steps": 10})
+    with pytest.raises(ConfigError, match="unknown"):
+        train_chains(["sideways"], tmp_path)
+    with pytest.raises(ConfigError, match="start_model"):
+        load_chains(world, run=True)
+    with pytest.raises(CourseModelError, match="not shipped"):
+        load_chains(world, folder=tmp_path)
