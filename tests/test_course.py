@@ -204,8 +204,8 @@ def test_a_wheel_ships_the_course_configs_and_weights(tmp_path):
     )
     (wheel,) = tmp_path.glob("hmdlib-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    for name in SHIPPED:
-        assert f"hmdlib/course/weights/{name}.pt" in names and f"hmdlib/course/weights/{name}.json" in names
+    for path in WEIGHTS_DIR.iterdir():  # every model and notebook 05's MCMC chains
+        assert f"hmdlib/course/weights/{path.name}" in names, path.name
     assert {f"hmdlib/course/configs/model{s}.toml" for s in range(5)} <= names
 
 
