@@ -33,16 +33,50 @@ setup() {
     fi
 }
 
+execute_notebook() {  # one notebook into build/notebooks/, its log beside it; prints its wall time
+    local nb=$1 name start rc
+    name=$(basename "$nb" .ipynb)
+    start=$(date +%s)
+    set +e
+    "$VENV/bin/jupyter" nbconvert --to notebook --execute --ExecutePreprocessor.timeout=900 \
+        --ExecutePreprocessor.kernel_name=python3 --output-dir build/notebooks "$nb" --log-level WARN \
+        >"build/notebooks/$name.log" 2>&1
+    rc=$?
+    set -e
+    if [ "$rc" -ne 0 ]; then
+        echo "== FAILED $nb ($(($(date +%s) - start)) s), log: build/notebooks/$name.log" >&2
+        tail -n 30 "build/notebooks/$name.log" >&2
+        return "$rc"
+    fi
+    echo "== executed $nb in $(($(date +%s) - start)) s"
+}
+
 run_notebooks() {
+    # Each notebook's kernel uses one torch thread, so NOTEBOOK_JOBS (default: the CPU count, at most 2)
+    # notebooks run at once, the longest first; the cache they share is locked per entry (built once).
     mkdir -p build/notebooks
-    local nb
+    local jobs=${NOTEBOOK_JOBS:-$(nproc 2>/dev/null || echo 1)}
+    [ "$jobs" -gt 2 ] && jobs=2
+    local order=(notebooks/05_*.ipynb notebooks/04_*.ipynb notebooks/03_*.ipynb notebooks/01_*.ipynb notebooks/02_*.ipynb)
+    local nb all=()
     for nb in notebooks/[0-9][0-9]_*.ipynb; do
         [ -e "$nb" ] || { echo "no notebooks found in notebooks/" >&2; exit 1; }
-        echo "== executing $nb"
-        "$VENV/bin/jupyter" nbconvert --to notebook --execute --ExecutePreprocessor.timeout=900 \
-            --ExecutePreprocessor.kernel_name=python3 --output-dir build/notebooks "$nb" --log-level WARN
+        all+=("$nb")
     done
-    echo "executed notebooks are in build/notebooks/"
+    # the known long ones first, then any other notebook in name order
+    local queue=() seen=" "
+    for nb in "${order[@]}" "${all[@]}"; do
+        [ -e "$nb" ] && [[ "$seen" != *" $nb "* ]] && { queue+=("$nb"); seen+="$nb "; }
+    done
+    local start failed=0
+    start=$(date +%s)
+    export -f execute_notebook
+    export VENV
+    # one BLAS / OpenMP thread per kernel when two run at once (the notebooks set torch's themselves)
+    [ "$jobs" -gt 1 ] && export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
+    printf '%s\n' "${queue[@]}" | xargs -P "$jobs" -I{} bash -c 'execute_notebook "$1"' _ {} || failed=1
+    echo "notebook suite: $(($(date +%s) - start)) s with $jobs at a time; executed notebooks are in build/notebooks/"
+    [ "$failed" -eq 0 ] || { echo "some notebooks failed (above)" >&2; exit 1; }
 }
 
 run_tests() {
