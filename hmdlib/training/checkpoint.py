@@ -4,12 +4,12 @@ The file format, writing and reading it, and the frozen parts one run loads from
 (:func:`save_checkpoint`, :func:`read_checkpoint`, :func:`load_decoder_state`, :func:`load_model0_state`) live
 in :mod:`hmdlib.checkpoint_io`, below the models and the training layer, and are re-exported here. This
 module adds what needs both: :func:`load_checkpoint` (the model of a checkpoint) and :func:`code_version`.
+Every checkpoint file is sealed with the SHA-256 of its bytes and checked on reading (:mod:`hmdlib.sealed_file`).
 """
 
 from __future__ import annotations
 
 import functools
-import hashlib
 import subprocess
 from pathlib import Path
 
@@ -24,6 +24,7 @@ from hmdlib.checkpoint_io import (
     read_checkpoint,
     save_checkpoint,
 )
+from hmdlib.data.cache import hash_file
 from hmdlib.errors import CheckpointError
 from hmdlib.models.vae import build_model
 from hmdlib.training.config import RunConfig
@@ -61,12 +62,8 @@ def code_version() -> dict[str, str]:
 
 
 def file_sha256(path: str | Path) -> str:
-    """SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with Path(path).open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    """SHA-256 of a file's bytes (:func:`hmdlib.data.cache.hash_file`, the one file hasher)."""
+    return hash_file(path)
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"):
