@@ -9,8 +9,8 @@
 
 Modules: ``conventions`` (OpenXR, Unity, hmdlib; the change of basis), ``offsets`` (grip/eye -> joints),
 ``resample`` (timestamped streams -> 30 Hz), ``calibration`` (floor, yaw, lost trackers), ``log`` (the CSV /
-JSON-lines format), ``pipeline`` (log -> model input -> bodies), ``export`` (BVH, npz), ``device_log`` (logs
-made from motion, as a device would record them). docs/headset.md has the conventions and the format.
+JSON-lines format), ``pipeline`` (log -> model input -> bodies), ``live`` (the same, sample by sample, for a
+live device), ``export`` (BVH, npz), ``device_log`` (logs made from motion, as a device would record them). docs/headset.md has the conventions and the format.
 """
 
 from hmdlib.headset.calibration import (
@@ -38,9 +38,16 @@ from hmdlib.headset.export import (
     write_bvh,
     write_stream_npz,
 )
+from hmdlib.headset.live import LiveFrame, LiveHeadset
 from hmdlib.headset.log import CSV_COLUMNS, HeadsetLog, read_headset_log, write_headset_log
 from hmdlib.headset.offsets import DEFAULT_OFFSETS, TRACKERS, TrackerOffsets
-from hmdlib.headset.pipeline import HeadsetInput, headset_input, log_to_stream, stream_bodies
+from hmdlib.headset.pipeline import (
+    HeadsetInput,
+    headset_input,
+    joints_from_device,
+    log_to_stream,
+    stream_bodies,
+)
 from hmdlib.headset.resample import MAX_GAP, TrackedStream, interpolate_stream, make_stream, resample_stream
 
 __all__ = [
@@ -57,6 +64,8 @@ __all__ = [
     "HeadsetInput",
     "HeadsetInputError",
     "HeadsetLog",
+    "LiveFrame",
+    "LiveHeadset",
     "TrackedStream",
     "TrackerOffsets",
     "bvh_round_trip_error",
@@ -67,6 +76,7 @@ __all__ = [
     "headset_input",
     "hold_last_valid",
     "interpolate_stream",
+    "joints_from_device",
     "log_to_stream",
     "make_stream",
     "pose_from_position_quaternion",

@@ -33,7 +33,7 @@ from hmdlib.headset.resample import MAX_GAP, TrackedStream, make_stream, resampl
 
 Tensor = torch.Tensor
 
-__all__ = ["HeadsetInput", "log_to_stream", "headset_input", "stream_bodies"]
+__all__ = ["HeadsetInput", "joints_from_device", "log_to_stream", "headset_input", "stream_bodies"]
 
 
 @dataclass(frozen=True)
@@ -69,16 +69,42 @@ def log_to_stream(
             f"{log.source}: the log does not name its convention; give one (openxr, unity or hmdlib)"
         )
     conv = get_convention(convention if convention is not None else log.convention)
-    quaternions = torch.where(
-        log.valid[..., None], log.quaternions, log.quaternions.new_tensor([0, 0, 0, 1.0])
-    )
-    positions = torch.where(log.valid[..., None], log.positions, torch.zeros(()))
-    device = pose_from_position_quaternion(positions, quaternions, log.source)
-    poses = device_to_smpl(device, conv)
-    if offsets is not None:
-        poses = offsets.tracker_to_joint(poses)
+    poses = joints_from_device(log.positions, log.quaternions, log.valid, conv, offsets, log.source)
     stream, repeats = make_stream(log.times - log.times[0], poses, log.valid, log.source)
     return stream, repeats, conv.name
+
+
+def joints_from_device(
+    positions: Tensor,
+    quaternions: Tensor,
+    valid: Tensor,
+    convention,
+    offsets: TrackerOffsets | None = DEFAULT_OFFSETS,
+    what: str = "headset sample",
+) -> Tensor:
+    """Tracker samples in a device convention -> joint poses in hmdlib's frame: position + quaternion ->
+    4x4, change of basis, tracker -> joint offset. positions [..., 3, 3], quaternions [..., 3, 4] (x, y, z,
+    w), valid [..., 3] -> [..., 3, 4, 4] float64 (the identity where invalid; invalid values are not read)."""
+    valid = torch.as_tensor(valid, dtype=torch.bool)
+    positions = torch.as_tensor(positions, dtype=torch.float64)
+    quaternions = torch.as_tensor(quaternions, dtype=torch.float64)
+    batch = tuple(valid.shape)
+    if (
+        len(batch) < 1
+        or batch[-1] != 3
+        or tuple(positions.shape) != (*batch, 3)
+        or tuple(quaternions.shape) != (*batch, 4)
+    ):
+        raise HeadsetInputError(
+            f"{what}: positions [..., 3, 3], quaternions [..., 3, 4] and valid [..., 3] (head, left, right) "
+            f"expected, got {tuple(positions.shape)}, {tuple(quaternions.shape)}, {batch}"
+        )
+    q = torch.where(valid[..., None], quaternions, quaternions.new_tensor([0, 0, 0, 1.0]))
+    p = torch.where(valid[..., None], positions, torch.zeros((), dtype=torch.float64))
+    poses = device_to_smpl(pose_from_position_quaternion(p, q, what), get_convention(convention))
+    if offsets is not None:
+        poses = offsets.tracker_to_joint(poses)
+    return torch.where(valid[..., None, None], poses, torch.eye(4, dtype=torch.float64))
 
 
 def headset_input(
