@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hmdlib.headset import device_log_from_motion, write_headset_log
+from hmdlib.headset import device_log_from_motion, synthetic_device_log, write_headset_log
 
 
 def main() -> None:
@@ -31,23 +31,18 @@ def main() -> None:
     )
     p.add_argument("--decimals", type=int, default=6)
     args = p.parse_args()
+    duration = args.seconds
     if args.motion is not None:
         from hmdlib.data import load_source
 
-        sequence = load_source(args.motion)
-    else:
-        from hmdlib.data.synthetic import generate_sequence
-
-        # a short clip of a longer sequence: the generator's activities need seconds to unfold and blend
-        start = 1.0
-        whole = generate_sequence(
-            max(args.seconds, 4.0) + start, args.seed, fps=120.0, activities=["walk", "wave:left"]
-        )
-        sequence = whole.slice(int(start * 120), int((start + args.seconds) * 120) + 1)
-    dropout = tuple(args.dropout) if args.dropout else (0.4 * sequence.duration, 0.55 * sequence.duration)
-    log = device_log_from_motion(
-        sequence, args.convention, args.rate, args.jitter, dropouts=(("left", *dropout),), seed=args.seed
-    )
+        sequence = load_source(args.motion, target_fps=None, min_frames=None)
+        duration = sequence.duration
+    dropout = tuple(args.dropout) if args.dropout else (0.4 * duration, 0.55 * duration)
+    options = dict(rate=args.rate, jitter=args.jitter, dropouts=(("left", *dropout),))
+    if args.motion is not None:
+        log = device_log_from_motion(sequence, args.convention, seed=args.seed, **options)
+    else:  # a clip cut from 1.0 s into a longer synthetic sequence (synthetic_device_log)
+        log, _ = synthetic_device_log(args.seconds, args.seed, convention=args.convention, **options)
     write_headset_log(args.out, log, args.decimals)
     print(f"wrote {args.out}: {log.num_samples} samples, {args.convention}, {args.rate:g} Hz")
 

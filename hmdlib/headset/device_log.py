@@ -98,14 +98,23 @@ def device_log_from_motion(
 
 
 def synthetic_device_log(
-    seconds: float = 4.0, seed: int = 0, activities=("walk", "wave:left"), convention: str = "unity", **kwargs
+    seconds: float = 4.0,
+    seed: int = 0,
+    activities=("walk", "wave:left"),
+    convention: str = "unity",
+    start: float = 1.0,
+    **kwargs,
 ) -> tuple[HeadsetLog, object]:
-    """A device log of a synthetic sequence (:func:`hmdlib.data.synthetic.generate_sequence`, made at 120 Hz
-    so the device's samples interpolate smooth motion) -> ``(log, sequence)``; kwargs as
-    :func:`device_log_from_motion`."""
+    """A device log of ``seconds`` of synthetic motion (:func:`hmdlib.data.synthetic.generate_sequence`,
+    made at 120 Hz so the device's samples interpolate smooth motion, and cut from ``start`` seconds into a
+    sequence of at least 4 s: the activities need seconds to unfold and blend, and a sequence of under a
+    second on its own can crouch to the floor) -> ``(log, the motion clip)``; kwargs as
+    :func:`device_log_from_motion` (its times start at 0 with the clip)."""
     from hmdlib.data.synthetic import generate_sequence
 
-    sequence = generate_sequence(
-        seconds, seed, fps=120.0, activities=list(activities) if activities else None
+    fps = 120.0
+    whole = generate_sequence(
+        max(seconds, 4.0) + start, seed, fps=fps, activities=list(activities) if activities else None
     )
+    sequence = whole.slice(int(round(start * fps)), int(round((start + seconds) * fps)) + 1)
     return device_log_from_motion(sequence, convention=convention, seed=seed, **kwargs), sequence

@@ -183,10 +183,11 @@ def test_the_cli_with_a_shipped_course_model(tmp_path, capsys):
 @pytest.mark.parametrize("rate", [72.0, 120.0])
 def test_other_device_rates(unity_log, rate):
     _, sequence = unity_log
-    frames = headset_input(device_log_from_motion(sequence, "unity", rate=rate, jitter=0.3 / rate, seed=4))
+    log = device_log_from_motion(sequence, "unity", rate=rate, jitter=0.3 / rate, seed=4)
+    frames = headset_input(log)
     truth = _truth(sequence, frames.num_frames)
     a = canonical_transform_from_reference(frames.poses[0, 0]) @ frames.poses
     b = canonical_transform_from_reference(truth[0, 0]) @ truth
     err = (a[..., :3, 3] - b[..., :3, 3]).norm(dim=-1)
     assert err[frames.valid].max() < 0.004
-    assert frames.num_frames == 75
+    assert frames.num_frames == int(float(log.times[-1] - log.times[0]) * 30 + 1e-9) + 1  # 2.5 s: 75 or 76
