@@ -144,6 +144,22 @@ def test_offsets_round_trip_and_json():
     assert DEFAULT_OFFSETS.left[:3, 3].norm().item() == pytest.approx(math.hypot(0.03, 0.07))
 
 
+def test_offsets_from_a_json_file(tmp_path):
+    import json
+
+    path = tmp_path / "offsets.json"
+    path.write_text(json.dumps({"left": {"position": [0.0, 0.05, 0.0]}}))
+    offsets = TrackerOffsets.from_json(path)
+    assert torch.equal(
+        offsets.left,
+        torch.eye(4, dtype=F64).index_put_((torch.tensor(1), torch.tensor(3)), torch.tensor(0.05, dtype=F64)),
+    )
+    assert torch.equal(offsets.right, DEFAULT_OFFSETS.right)
+    path.write_text("{not json")
+    with pytest.raises(HeadsetInputError, match="cannot read the offsets"):
+        TrackerOffsets.from_json(path)
+
+
 def test_bad_input_is_named():
     with pytest.raises(HeadsetInputError, match=r"position must have shape \[\.\.\., 3\]"):
         pose_from_position_quaternion(torch.zeros(2), torch.tensor([0.0, 0, 0, 1]))

@@ -153,6 +153,10 @@ def test_the_cli_on_the_example_log_and_its_errors(tiny_checkpoint, tmp_path, ca
         main(["stream", str(example), "--checkpoint", str(path), "--out", str(out), "--bvh-units", "cm"]) == 0
     )
     assert (tmp_path / "example.bvh").stat().st_size > 0
+    offsets = tmp_path / "offsets.json"
+    offsets.write_text('{"head": {"position": [0, -0.06, -0.1]}}')
+    for extra in (["--no-offsets", "--head-height", "1.49"], ["--offsets", str(offsets), "--jit"]):
+        assert main(["stream", str(example), "--checkpoint", str(path), "--out", str(out), *extra]) == 0
     assert (
         main(["stream", str(example), "--checkpoint", str(path), "--convention", "vive", "--out", str(out)])
         == 2
