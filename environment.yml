@@ -1,4 +1,4 @@
-# conda env create -f environment.yml && conda activate hmdlib && pip install -e ".[test,ray]"
+# conda env create -f environment.yml && conda activate hmdlib && pip install -e ".[test,ray,onnx]"
 # Keep in sync with pyproject.toml (tests/test_packaging.py checks it).
 name: hmdlib
 channels:
@@ -29,3 +29,5 @@ dependencies:
   - pip:
       - roma>=1.4
       - ray>=2.40  # the sweep's Ray backend (the optional extra "ray"); on PyPI as ray
+      - onnx>=1.17  # the optional extra "onnx": the streaming step exported to ONNX
+      - onnxruntime>=1.20

@@ -24,8 +24,9 @@ setup() {
     if [ ! -f "$stamp" ]; then
         "$VENV/bin/python" -m pip install --quiet --upgrade pip
         "$VENV/bin/python" -m pip install --quiet "torch==$TORCH_VERSION"
-        # the ray extra: tests/test_sweep_ray.py runs the sweep on a local Ray cluster (ray needs no torch)
-        "$VENV/bin/python" -m pip install --quiet -e ".[test,ray]"
+        # the ray extra: tests/test_sweep_ray.py runs the sweep on a local Ray cluster (ray needs no torch);
+        # the onnx extra: tests/models/test_onnx.py runs the exported streaming step in onnxruntime
+        "$VENV/bin/python" -m pip install --quiet -e ".[test,ray,onnx]"
         # A kernel named for the venv, so JupyterLab (from any install) opens the notebooks in it.
         "$VENV/bin/python" -m ipykernel install --sys-prefix --name hmdlib --display-name "Python (hmdlib)" >/dev/null
         rm -f "$VENV"/.hmdlib-setup-*

@@ -1,5 +1,5 @@
 """environment.yml (conda) and pyproject.toml (pip) name the same packages with the same lower bounds; the
-setup script installs the CPU torch first, then the package with the test and ray extras."""
+setup script installs the CPU torch first, then the package with the test, ray and onnx extras."""
 
 import re
 from pathlib import Path
@@ -26,7 +26,7 @@ def _split(requirement: str) -> tuple[str, str]:
 def _pip_requirements() -> dict[str, str]:
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     extras = project["optional-dependencies"]
-    reqs = project["dependencies"] + extras["test"] + extras["ray"]
+    reqs = project["dependencies"] + extras["test"] + extras["ray"] + extras["onnx"]
     return dict(_split(r) for r in reqs)
 
 
@@ -55,6 +55,6 @@ def test_environment_yml_matches_pyproject():
 def test_setup_script_pins_the_cpu_torch_first():
     script = (ROOT / "scripts" / "dev.sh").read_text()
     torch_line = script.index('pip install --quiet "torch==$TORCH_VERSION"')
-    package_line = script.index('pip install --quiet -e ".[test,ray]"')
+    package_line = script.index('pip install --quiet -e ".[test,ray,onnx]"')
     assert torch_line < package_line
     assert re.search(r"^TORCH_VERSION=2\.13\.0", script, re.M)
