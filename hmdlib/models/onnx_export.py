@@ -1,0 +1,257 @@
+"""The streaming step as an ONNX graph for a game engine: :func:`export_streaming_onnx`, and
+:class:`OnnxStreamingPredictor`, which runs it with onnxruntime behind :class:`StreamingPredictor`'s API.
+
+The graph is the per-step map of ``StreamingPredictor(model, jit=True, canonicalize=...)``: the packed core
+(encoder mean, decoder, forward kinematics; :class:`~hmdlib.models.streaming._PackedCore`) with the state
+passed in and out, so the engine owns it and nothing is hidden in the runtime:
+
+======================  ===================  ==================================================================
+name                    shape (float32)      meaning
+======================  ===================  ==================================================================
+``head_and_hands``      [3, 4, 4]            the newest head, left wrist, right wrist poses (input)
+``history``             [T, 3, 4, 4]         sequence models only (input): the previous step's window,
+                                             oldest first; **all zeros starts a stream** (the first frame
+                                             then fills the window, the padding of :func:`predict`)
+``body``                [22, 4, 4]           the SMPL-22 global poses of the posterior mean (output)
+``next_history``        [T, 3, 4, 4]         sequence models only (output): feed it back as ``history``
+======================  ===================  ==================================================================
+
+T is the encoder's history (16). Per-frame models (settings 1, 3) have no state: ``head_and_hands`` ->
+``body``. With ``canonicalize="headset"`` poses are in world coordinates in and out, and the canonical frame
+of the newest head pose (:func:`hmdlib.data.preprocess.canonical_transform_from_reference`: heading from the
+head's +Z axis on the ground, +Y when +Z is vertical, no heading for a zero rotation) is computed inside the
+graph, so an engine needs no host code; the history is kept in world coordinates. Without it the poses are
+in the model's frame, as for ``StreamingPredictor(canonicalize=None)``.
+
+The graph does not validate its input (an engine would check in its own code): :class:`OnnxStreamingPredictor`
+runs the same checks as :class:`StreamingPredictor` (its ``_check_frame``) before anything runs, and a
+rejected frame leaves the history unchanged.
+
+Exporter: the TorchScript-based ``torch.onnx.export(..., dynamo=False)``, opset 17. The packed core is
+straight-line tensor code at fixed shapes, which tracing captures exactly; the dynamo exporter (torch.export
++ onnxscript) gave a graph of the same operators but adds onnxscript and torch.export's constraints to the
+export path for nothing here. The kernel-3 convolutions, an ``as_strided`` im2col view in the TorchScript
+core (ONNX has no strided view), are three slices concatenated in the same tap-major order.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import json
+import os
+import warnings
+from pathlib import Path
+
+import torch
+
+from hmdlib.atomic_write import atomic_write_bytes
+from hmdlib.errors import ConfigError
+from hmdlib.geometry import se3
+from hmdlib.models.streaming import _check_frame, _PackedCore, _PackedSequenceEncoder
+from hmdlib.models.vae import HmdVAE
+
+Tensor = torch.Tensor
+
+__all__ = ["OPSET", "export_streaming_onnx", "OnnxStreamingPredictor"]
+
+OPSET = 17
+"""The ONNX opset of the exported graph (LayerNormalization needs 17)."""
+
+_META_KEY = "hmdlib.streaming"
+
+
+class _SliceIm2colEncoder(_PackedSequenceEncoder):
+    """:class:`_PackedSequenceEncoder` with its im2col built from three row slices (tap-major, as the
+    packed weights) instead of an ``as_strided`` view, which ONNX cannot express."""
+
+    def _conv(self, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
+        padded = torch.cat([self.zero_row, h, self.zero_row])
+        T = self.T
+        cols = torch.cat([padded[0:T], padded[1 : T + 1], padded[2 : T + 2]], dim=1)  # [T, 3C]
+        return torch.addmm(b, cols, w)
+
+
+def _canonical_frame_graph(head: Tensor) -> tuple[Tensor, Tensor]:
+    """``canonical_transform_from_reference(head)`` and its inverse as tensor operators: head [4, 4] ->
+    (C, C^-1) [4, 4]; the same rule as ``hmdlib.models.streaming._canonical_frame_from_rows``."""
+    up = head[[0, 2], 1]  # (x, z) of the head's +Y axis
+    forward = head[[0, 2], 2]  # (x, z) of its +Z axis
+    f = torch.where((forward * forward).sum() >= 1e-6, forward, up)
+    n = torch.sqrt((f * f).sum())
+    flat = n <= 0
+    safe = torch.where(flat, torch.ones_like(n), n)
+    s = torch.where(flat, torch.zeros_like(n), f[0] / safe)
+    c = torch.where(flat, torch.ones_like(n), f[1] / safe)
+    o_x, o_z = head[0, 3], head[2, 3]
+    t_x, t_z = s * o_z - c * o_x, -s * o_x - c * o_z
+    zero, one = torch.zeros_like(n), torch.ones_like(n)
+    C = torch.stack([c, zero, -s, t_x, zero, one, zero, zero, s, zero, c, t_z, zero, zero, zero, one])
+    C_inv = torch.stack([c, zero, s, o_x, zero, one, zero, zero, -s, zero, c, o_z, zero, zero, zero, one])
+    return C.reshape(4, 4), C_inv.reshape(4, 4)
+
+
+class _OnnxStep(torch.nn.Module):
+    """One streaming step with explicit state: (head_and_hands [3, 4, 4], history [T, 3, 4, 4]) ->
+    (body [22, 4, 4], next_history [T, 3, 4, 4]); per-frame models: head_and_hands -> body."""
+
+    def __init__(self, model: HmdVAE, canonicalize: bool):
+        super().__init__()
+        core = _PackedCore(model)
+        if isinstance(core.encoder, _PackedSequenceEncoder):
+            core.encoder.__class__ = _SliceIm2colEncoder  # same buffers, ONNX-expressible im2col
+        self.core = core
+        self.canonicalize = canonicalize
+        self.sequence = model.is_sequence_model
+
+    def forward(self, head_and_hands: Tensor, history: Tensor | None = None):
+        frame = head_and_hands[None]
+        if self.sequence:
+            # all zeros (a pose's [3, 3] entry is 1): a new stream, the frame fills the window
+            empty = history[-1, 0, 3, 3] == 0
+            history = torch.where(empty, frame.expand_as(history), history)
+            window = torch.cat([history[1:], frame])
+        else:
+            window = frame
+        if self.canonicalize:
+            C, C_inv = _canonical_frame_graph(head_and_hands[0])
+            blocks = C[:3] @ window  # [T, 3, 3, 4]
+        else:
+            blocks = window[..., :3, :]
+        body = self.core(blocks.reshape(window.shape[0], 36))
+        if self.canonicalize:
+            body = C_inv @ body
+        return (body, window) if self.sequence else body
+
+
+def export_streaming_onnx(
+    model: HmdVAE, path: str | os.PathLike, canonicalize: str | None = None, opset: int = OPSET
+) -> Path:
+    """Write the streaming step of ``model`` as an ONNX graph (module docstring: inputs, outputs, state).
+
+    model: an :class:`HmdVAE` of setting 1..4 in float32 (any device: the graph is built from a CPU copy of
+        its weights, a snapshot). canonicalize: ``None`` (poses in the model's frame) or ``"headset"``
+        (world coordinates in and out, for a model trained in the headset frame), as for
+        :class:`StreamingPredictor`. opset: at least 17.
+    -> ``path``, written atomically (:mod:`hmdlib.atomic_write`); the graph's metadata records the setting,
+    the history length and ``canonicalize`` for :class:`OnnxStreamingPredictor`.
+    Raises :class:`~hmdlib.errors.ConfigError` for what cannot be exported (setting 0, another dtype, an
+    unknown ``canonicalize``, an opset below 17, not an HmdVAE).
+    """
+    if not isinstance(model, HmdVAE):
+        raise ConfigError(f"export_streaming_onnx: model must be an HmdVAE, got {type(model).__name__}")
+    if model.setting == 0:
+        raise ConfigError(
+            "export_streaming_onnx needs a head-and-hands model (settings 1-4), got setting 0 (it encodes "
+            "the full body)"
+        )
+    if canonicalize not in (None, "headset"):
+        raise ConfigError(
+            f"export_streaming_onnx: canonicalize must be None or 'headset', got {canonicalize!r}"
+        )
+    dtype = next(model.parameters()).dtype
+    if dtype != torch.float32:
+        raise ConfigError(
+            f"export_streaming_onnx: the graph is float32; the model is {str(dtype).removeprefix('torch.')} "
+            "(export a float32 copy: model.float())"
+        )
+    if not isinstance(opset, int) or opset < OPSET:
+        raise ConfigError(f"export_streaming_onnx: opset must be an integer >= {OPSET}, got {opset!r}")
+    try:
+        import onnx
+    except ImportError as e:
+        raise ImportError("export_streaming_onnx needs onnx: pip install 'hmdlib[onnx]'") from e
+    was_training = model.training
+    cpu_model = model if next(model.parameters()).device.type == "cpu" else _cpu_copy(model)
+    try:
+        with torch.no_grad():
+            step = _OnnxStep(cpu_model.eval(), canonicalize == "headset").eval()
+        T = model.encoder.history if model.is_sequence_model else 0
+        frame = torch.eye(4).expand(3, 4, 4).contiguous()
+        args = (frame, torch.zeros(T, 3, 4, 4)) if T else (frame,)
+        inputs = ["head_and_hands", "history"] if T else ["head_and_hands"]
+        outputs = ["body", "next_history"] if T else ["body"]
+        buffer = io.BytesIO()
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter (module docstring)
+            warnings.simplefilter("ignore", FutureWarning)
+            torch.onnx.export(
+                step,
+                args,
+                buffer,
+                input_names=inputs,
+                output_names=outputs,
+                opset_version=opset,
+                dynamo=False,
+            )
+    finally:
+        model.train(was_training)
+    graph = onnx.load_from_string(buffer.getvalue())
+    meta = {"setting": model.setting, "history": T, "canonicalize": canonicalize, "opset": opset}
+    entry = graph.metadata_props.add()
+    entry.key, entry.value = _META_KEY, json.dumps(meta)
+    frame = "world coordinates" if canonicalize else "the model's frame"
+    start = "; an all-zero history starts a new stream" if T else ""
+    graph.doc_string = (
+        f"hmdlib streaming step, setting {model.setting}: {inputs} -> {outputs} in {frame}{start}"
+    )
+    onnx.checker.check_model(graph)
+    return atomic_write_bytes(path, graph.SerializeToString())
+
+
+def _cpu_copy(model: HmdVAE) -> HmdVAE:
+    return copy.deepcopy(model).cpu()
+
+
+class OnnxStreamingPredictor:
+    """:class:`StreamingPredictor`'s ``step`` / ``reset`` on an exported graph, run by onnxruntime (CPU).
+
+    path: a file written by :func:`export_streaming_onnx` (its metadata gives the history length and the
+    frame). threads: onnxruntime's intra-op threads (``None``: its default, all cores; 1 for the lowest
+    latency at batch 1, as for torch). Each step validates its frame with StreamingPredictor's checks
+    (:class:`~hmdlib.errors.StreamingInputError`, raised before any state changes) and takes the same inputs:
+    [3, 4, 4] float32 CPU poses, or features [3, 12] / [36] in the model frame; -> [22, 4, 4] float32.
+    """
+
+    def __init__(self, path: str | os.PathLike, threads: int | None = None):
+        try:
+            import onnxruntime as ort
+        except ImportError as e:
+            raise ImportError("OnnxStreamingPredictor needs onnxruntime: pip install 'hmdlib[onnx]'") from e
+        options = ort.SessionOptions()
+        if threads is not None:
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        meta = self.session.get_modelmeta().custom_metadata_map.get(_META_KEY)
+        if meta is None:
+            raise ConfigError(
+                f"{path}: not a graph written by export_streaming_onnx (no {_META_KEY} metadata)"
+            )
+        meta = json.loads(meta)
+        self.setting, self.T, self.canonicalize = meta["setting"], meta["history"], meta["canonicalize"]
+        self._expects = torch.empty(0, dtype=torch.float32)
+        self._history = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history: the next step starts a new stream (its frame fills the whole window)."""
+        if self.T:
+            import numpy as np
+
+            self._history = np.zeros((self.T, 3, 4, 4), dtype=np.float32)
+
+    def step(self, head_and_hands: Tensor) -> Tensor:
+        """The body for the newest frame: as :meth:`StreamingPredictor.step` (same inputs, same errors)."""
+        _check_frame(head_and_hands, self._expects, self.canonicalize is not None)
+        poses = head_and_hands
+        if poses.shape != (3, 4, 4):
+            poses = se3.from_features(poses.reshape(3, 12))
+        feed = {"head_and_hands": poses.detach().contiguous().numpy()}
+        if self.T:
+            feed["history"] = self._history
+            body, self._history = self.session.run(None, feed)  # only a successful run updates the state
+        else:
+            (body,) = self.session.run(None, feed)
+        return torch.from_numpy(body)
