@@ -28,10 +28,13 @@ runs the same checks as :class:`StreamingPredictor` (its ``_check_frame``) befor
 rejected frame leaves the history unchanged.
 
 Exporter: the TorchScript-based ``torch.onnx.export(..., dynamo=False)``, opset 17. The packed core is
-straight-line tensor code at fixed shapes, which tracing captures exactly; the dynamo exporter (torch.export
-+ onnxscript) gave a graph of the same operators but adds onnxscript and torch.export's constraints to the
-export path for nothing here. The kernel-3 convolutions, an ``as_strided`` im2col view in the TorchScript
-core (ONNX has no strided view), are three slices concatenated in the same tap-major order.
+straight-line tensor code at fixed shapes, which tracing captures exactly, in about a second. The dynamo
+exporter (``dynamo=True``, torch.export + onnxscript) also exports it, in 26 s, printing its progress, with
+the same latency in onnxruntime; torch 2.13 marks the TorchScript exporter deprecated, so should a later
+torch drop it, ``dynamo=True`` is the one-line change (docs/models.md#onnx-export). Two parts of the TorchScript core
+are rewritten for ONNX: the kernel-3 convolutions' ``as_strided`` im2col view (ONNX has no strided view) is
+one row gather, and the canonical frame, computed on the host from six scalars by StreamingPredictor, is a
+few graph operators (:func:`_canonical_frame_graph`).
 """
 
 from __future__ import annotations
@@ -61,34 +64,46 @@ OPSET = 17
 _META_KEY = "hmdlib.streaming"
 
 
-class _SliceIm2colEncoder(_PackedSequenceEncoder):
-    """:class:`_PackedSequenceEncoder` with its im2col built from three row slices (tap-major, as the
-    packed weights) instead of an ``as_strided`` view, which ONNX cannot express."""
+class _GatherIm2colEncoder(_PackedSequenceEncoder):
+    """:class:`_PackedSequenceEncoder` with its im2col as one row gather of the padded map (rows t, t+1,
+    t+2 for output t, tap-major as the packed weights) instead of an ``as_strided`` view, which ONNX cannot
+    express (three slices and a concat measured 9 % slower in onnxruntime)."""
 
     def _conv(self, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
         padded = torch.cat([self.zero_row, h, self.zero_row])
-        T = self.T
-        cols = torch.cat([padded[0:T], padded[1 : T + 1], padded[2 : T + 2]], dim=1)  # [T, 3C]
+        cols = padded.index_select(0, self.im2col_rows).reshape(self.T, 3 * self.C)  # [T, 3C]
         return torch.addmm(b, cols, w)
 
 
-def _canonical_frame_graph(head: Tensor) -> tuple[Tensor, Tensor]:
+def _frame_matrix() -> Tensor:
+    """[32, 9]: the entries of C and C^-1 (row-major) as linear maps of ``q = (s, c, s o_x, s o_z, c o_x,
+    c o_z, 1, o_x, o_z)``, with ``C = R_y(-psi) T(-o)``, ``C^-1 = T(o) R_y(psi)``, ``(s, c) = (sin psi, cos psi)``."""
+    q = {"s": 0, "c": 1, "s*ox": 2, "s*oz": 3, "c*ox": 4, "c*oz": 5, "1": 6, "ox": 7, "oz": 8}
+    C = {0: {"c": 1}, 2: {"s": -1}, 3: {"s*oz": 1, "c*ox": -1}, 5: {"1": 1}, 8: {"s": 1}, 10: {"c": 1},
+         11: {"s*ox": -1, "c*oz": -1}, 15: {"1": 1}}  # fmt: skip
+    C_inv = {0: {"c": 1}, 2: {"s": 1}, 3: {"ox": 1}, 5: {"1": 1}, 8: {"s": -1}, 10: {"c": 1}, 11: {"oz": 1},
+             15: {"1": 1}}  # fmt: skip
+    M = torch.zeros(32, 9)
+    for offset, entries in ((0, C), (16, C_inv)):
+        for i, terms in entries.items():
+            for name, value in terms.items():
+                M[offset + i, q[name]] = value
+    return M
+
+
+def _canonical_frame_graph(head: Tensor, matrix: Tensor, one: Tensor) -> tuple[Tensor, Tensor]:
     """``canonical_transform_from_reference(head)`` and its inverse as tensor operators: head [4, 4] ->
-    (C, C^-1) [4, 4]; the same rule as ``hmdlib.models.streaming._canonical_frame_from_rows``."""
-    up = head[[0, 2], 1]  # (x, z) of the head's +Y axis
-    forward = head[[0, 2], 2]  # (x, z) of its +Z axis
+    (C, C^-1) [4, 4]; the same rule as ``hmdlib.models.streaming._canonical_frame_from_rows`` (heading from
+    the head's +Z axis on the ground, its +Y axis when +Z is vertical, none for a zero rotation): one
+    product of :func:`_frame_matrix` with ``q``, a few operators instead of 32 scalars stacked."""
+    forward, up = head[[0, 2], 2], head[[0, 2], 1]  # (x, z) of the head's +Z and +Y axes
     f = torch.where((forward * forward).sum() >= 1e-6, forward, up)
     n = torch.sqrt((f * f).sum())
-    flat = n <= 0
-    safe = torch.where(flat, torch.ones_like(n), n)
-    s = torch.where(flat, torch.zeros_like(n), f[0] / safe)
-    c = torch.where(flat, torch.ones_like(n), f[1] / safe)
-    o_x, o_z = head[0, 3], head[2, 3]
-    t_x, t_z = s * o_z - c * o_x, -s * o_x - c * o_z
-    zero, one = torch.zeros_like(n), torch.ones_like(n)
-    C = torch.stack([c, zero, -s, t_x, zero, one, zero, zero, s, zero, c, t_z, zero, zero, zero, one])
-    C_inv = torch.stack([c, zero, s, o_x, zero, one, zero, zero, -s, zero, c, o_z, zero, zero, zero, one])
-    return C.reshape(4, 4), C_inv.reshape(4, 4)
+    sc = torch.where(n > 0, f / n.clamp_min(1e-30), torch.tensor([0.0, 1.0]))  # (sin psi, cos psi)
+    o = head[[0, 2], 3]  # (o_x, o_z)
+    q = torch.cat([sc, (sc[:, None] * o[None]).reshape(4), one, o])
+    entries = (matrix @ q).reshape(2, 4, 4)
+    return entries[0], entries[1]
 
 
 class _OnnxStep(torch.nn.Module):
@@ -99,8 +114,13 @@ class _OnnxStep(torch.nn.Module):
         super().__init__()
         core = _PackedCore(model)
         if isinstance(core.encoder, _PackedSequenceEncoder):
-            core.encoder.__class__ = _SliceIm2colEncoder  # same buffers, ONNX-expressible im2col
+            core.encoder.__class__ = _GatherIm2colEncoder  # the same buffers, an ONNX-expressible im2col
+            T = core.encoder.T
+            rows = (torch.arange(T)[:, None] + torch.arange(3)).reshape(-1)
+            core.encoder.register_buffer("im2col_rows", rows, persistent=False)
         self.core = core
+        self.register_buffer("frame_matrix", _frame_matrix(), persistent=False)
+        self.register_buffer("one", torch.ones(1), persistent=False)
         self.canonicalize = canonicalize
         self.sequence = model.is_sequence_model
 
@@ -114,7 +134,7 @@ class _OnnxStep(torch.nn.Module):
         else:
             window = frame
         if self.canonicalize:
-            C, C_inv = _canonical_frame_graph(head_and_hands[0])
+            C, C_inv = _canonical_frame_graph(head_and_hands[0], self.frame_matrix, self.one)
             blocks = C[:3] @ window  # [T, 3, 3, 4]
         else:
             blocks = window[..., :3, :]
