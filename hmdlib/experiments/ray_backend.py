@@ -106,14 +106,14 @@ def _outcome(status: str, t0: float, **fields) -> dict[str, Any]:
     }
 
 
-def _sweep_task(run, data, start_frame, num_threads, manifest_hash, execute, parent=None):
+def _sweep_task(run, data, start_frame, num_threads, manifest_hash, execute, finished_row, parent=None):
     """One planned run in a Ray worker: the outcome as a dict (never raises for a run's own error).
 
-    ``parent`` is the model-0 task's outcome (Ray resolves the ObjectRef before this starts), or None.
+    ``execute`` / ``finished_row``: :func:`~hmdlib.experiments.sweep.execute_run` and ``finished_row`` (passed
+    in by the sweep, so that this module does not import it back); ``parent`` is the model-0 task's outcome
+    (Ray resolves the ObjectRef before this starts), or None.
     """
     import torch
-
-    from hmdlib.experiments.sweep import execute_run, finished_row
 
     t0 = time.perf_counter()
     torch.set_num_threads(num_threads)
@@ -123,7 +123,7 @@ def _sweep_task(run, data, start_frame, num_threads, manifest_hash, execute, par
         row = finished_row(run, manifest_hash, start_frame)
         if row is not None:
             return _outcome("skipped", t0, row=row)
-        row = (execute or execute_run)(run, data, start_frame)
+        row = execute(run, data, start_frame)
     except Exception as exc:  # a user error: returned, not raised, so Ray does not retry it
         return _outcome("failed", t0, error=f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}")
     return _outcome("trained", t0, row=row)
@@ -147,11 +147,16 @@ def run_on_ray(
     settle: Callable,
     callback: Callable | None = None,
     workers: int = 1,
+    *,
+    execute_run: Callable,
+    finished_row: Callable,
+    outcome: type,
 ) -> None:
-    """Run ``plan`` as Ray tasks; ``settle(run, RunOutcome)`` is called in this process as each run ends
+    """Run ``plan`` as Ray tasks; ``settle(run, outcome(...))`` is called in this process as each run ends
     (for a model 3/4 run always after its model 0). Runs whose record is already finished are settled as
-    skipped without a task. Called by :func:`hmdlib.experiments.sweep.run_sweep`, which validated the plan."""
-    from hmdlib.experiments.sweep import RunOutcome, finished_row
+    skipped without a task. Called by :func:`hmdlib.experiments.sweep.run_sweep`, which validated the plan and
+    passes its ``execute_run``, ``finished_row`` and ``RunOutcome`` (this module does not import the sweep)."""
+    execute = options.execute or execute_run
 
     ray = _import_ray()
     if options.max_retries < 0:
@@ -175,7 +180,7 @@ def run_on_ray(
             row = finished_row(run, manifest_hash, start_frame)
             if row is not None:
                 skipped.add(run.run_id)
-                settle(run, RunOutcome(run.run_id, "skipped", row=row))
+                settle(run, outcome(run.run_id, "skipped", row=row))
                 continue
         todo.append(run)
     if not todo:
@@ -198,7 +203,7 @@ def run_on_ray(
                 max_retries=options.max_retries,
                 retry_exceptions=False,
                 name=f"hmd-sweep:{run.run_id}",
-            ).remote(run, data_ref, start_frame, num_threads, manifest_hash, options.execute, parent)
+            ).remote(run, data_ref, start_frame, num_threads, manifest_hash, execute, finished_row, parent)
             refs[run.run_id] = ref
             pending[ref] = (run, time.perf_counter())
             if callback is not None:
@@ -214,13 +219,13 @@ def run_on_ray(
                     if run.depends_on in failed:
                         message = f"model 0 run {run.depends_on} failed: {message}"
                     failed.add(run.run_id)
-                    settle(run, RunOutcome(run.run_id, "failed", None, message, time.perf_counter() - t0))
+                    settle(run, outcome(run.run_id, "failed", None, message, time.perf_counter() - t0))
                     continue
                 if out["status"] == "failed":
                     failed.add(run.run_id)
                 settle(
                     run,
-                    RunOutcome(run.run_id, out["status"], out.get("row"), out.get("error"), out["seconds"]),
+                    outcome(run.run_id, out["status"], out.get("row"), out.get("error"), out["seconds"]),
                 )
     finally:
         for ref in pending:  # interrupted (Ctrl-C or an error here): do not leave tasks running

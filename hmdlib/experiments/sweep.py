@@ -541,7 +541,17 @@ def run_sweep(
     try:
         if backend == "ray":
             run_on_ray(
-                plan, data, start_frame, num_threads, ray_options or RayOptions(), settle, callback, workers
+                plan,
+                data,
+                start_frame,
+                num_threads,
+                ray_options or RayOptions(),
+                settle,
+                callback,
+                workers,
+                execute_run=execute_run,
+                finished_row=finished_row,
+                outcome=RunOutcome,
             )
         else:
             _run_local(plan, data, start_frame, workers, num_threads, outcomes, settle, callback)
