@@ -1,4 +1,4 @@
-"""What the device layer and the frame cost: a shipped course model (trained in the pelvis frame) fed
+"""What the device layer and the frame cost: a shipped course model (trained in the pelvis or the headset frame) fed
 (a) the synthetic motion's own head and wrists and (b) a device log of the same motion (OpenXR or Unity,
 90 Hz, jitter, a 2 s left-hand dropout, offsets, calibration), both streamed in the head's frame by
 ``hmdlib.headset.stream_bodies``, beside (c) the same model given each window in the frame of the *true*
@@ -6,6 +6,7 @@ pelvis, as in its training and test (which a headset cannot know). MPJPE against
 0.5 s on (the history filled), up to the start heading and origin.
 
     .venv/bin/python examples/headset_accuracy.py --model model2 --seconds 30 --seeds 0 1 2
+    .venv/bin/python examples/headset_accuracy.py --model model2_headset --seconds 30 --seeds 0 1 2
 """
 
 from __future__ import annotations
@@ -55,9 +56,13 @@ def main() -> None:
     p.add_argument("--convention", default="openxr")
     args = p.parse_args()
     torch.set_num_threads(1)
-    from hmdlib.course import course_model
+    from hmdlib.course import course_model, course_runs
 
     model = course_model(args.model)
+    frame = course_runs()[args.model].config.frame  # "pelvis" (the course's models) or "headset"
+    variants = (("joints", "exact"), ("device log", "device"))
+    if frame == "pelvis":  # beside the frame it was trained and tested in, which a headset cannot know
+        variants += (("true pelvis", None),)
     rows = []
     for seed in args.seeds:
         sequence = generate_sequence(args.seconds, 1000 + seed, fps=120.0)
@@ -75,11 +80,12 @@ def main() -> None:
             seed=seed,
         )
         device = headset_input(log)
-        for name, frames in (("joints", exact), ("device log", device), ("true pelvis", None)):
+        for name, which in variants:
+            frames = {"exact": exact, "device": device}.get(which)
             if frames is None:
                 bodies, head0 = _true_pelvis_frame(model, truth), truth[0, 15]
             else:
-                bodies, head0 = stream_bodies(model, frames, frame="pelvis"), frames.poses[0, 0]
+                bodies, head0 = stream_bodies(model, frames, frame=frame), frames.poses[0, 0]
             n = min(bodies.shape[0], M)
             a = _aligned(bodies[:n], head0)[15:, :, :3, 3]
             b = _aligned(truth[:n], truth[0, 15])[15:, :, :3, 3]

@@ -58,7 +58,7 @@ def test_unknown_runs_and_config_dirs_are_clear_errors(tmp_path):
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("course")
     data = prepare_synthetic(minutes=3, seed=0, cache_dir=root)
-    WORLDS["tiny"] = {"minutes": 3.0, "seed": 0}
+    WORLDS["tiny"] = {"minutes": 3.0, "seed": 0, "frame": "pelvis"}
     config = course_runs()["beta_model1_b1"].config.replace(max_epochs=1, data_minutes=3.0, name="tiny")
     result = train_or_load(config, data, root / "run")
     mlp = MLPRegressorBaseline(history=16, width=32, depth=1, max_epochs=1, frame="pelvis").fit(data.train)
@@ -167,7 +167,7 @@ def test_the_recipe_at_a_reduced_budget_gives_models_of_the_same_kind(tmp_path):
     out = tmp_path / "weights"
     names = train_course(out_dir=out, cache_dir=tmp_path, max_epochs=1, world_minutes=3.0)
     assert names == list(course_runs()) == shipped_names(out)
-    data = {w: prepare_synthetic(minutes=3.0, seed=WORLDS[w]["seed"], cache_dir=tmp_path) for w in WORLDS}
+    data = {w: prepare_synthetic(**{**WORLDS[w], "minutes": 3.0}, cache_dir=tmp_path) for w in WORLDS}
     for name in names:
         shipped, rehearsed = read_manifest(name), read_manifest(name, out)
         assert rehearsed["kind"] == shipped["kind"] and rehearsed["epochs"] == 1

@@ -15,9 +15,9 @@ the model frame by frame (StreamingPredictor, world coordinates). The body is wr
 SMPL rest offsets; read back with hmdlib's BVH reader and checked) and npz.
 
 The model: --checkpoint (an hmdlib checkpoint of settings 1-4) or --model (a shipped course model,
-``hmd course list``). Models trained in the headset frame (configs/streaming) are the right input for a
-live stream; the course's models are trained in the pelvis frame and are streamed in the head's frame as
-an approximation (a note says so).
+``hmd course list``). Models trained in the headset frame are the right input for a live stream: the shipped
+``model2_headset`` (``--model model2_headset``), or configs/streaming; the other course models are trained in
+the pelvis frame and are streamed in the head's frame as an approximation (a note says so).
 """
 
 from __future__ import annotations
@@ -138,8 +138,8 @@ def run(args) -> int:
         print(
             f"note: {what} was trained in the pelvis frame; a headset has no pelvis, so it is streamed in the "
             "head's frame, an approximation that costs accuracy (course model2 on the synthetic world: MPJPE "
-            "7-10 cm against 1.5-1.8 cm given the true pelvis, docs/headset.md); train a headset-frame model "
-            '(frame = "headset", e.g. configs/streaming) for a real stream',
+            "7-10 cm against 1.5-1.8 cm given the true pelvis, docs/headset.md); use the headset-frame "
+            '--model model2_headset (1.8-2.6 cm from a device log), or a model trained with frame = "headset"',
             file=sys.stderr,
         )
     bodies = stream_bodies(model, frames, frame=frame, jit=args.jit)

@@ -10,6 +10,7 @@ its manifest and test metrics.
 |---|---|---|
 | ``model0`` ... ``model4`` | course world, 60 min | the five settings (notebooks 04, 05) |
 | ``model4_posterior_matching``, ``model4_matched_variance`` | course world | encoders that cover the ambiguity (05) |
+| ``model2_headset`` | course world, headset frame | model 2 for a live stream (``hmd stream --model``) |
 | ``mlp16`` | course world | the 16-frame MLP baseline (04) |
 | ``beta_model0_b*`` (7 betas), ``beta_model1_b*`` (5) | beta world, 20 min | the beta sweep (03) |
 """
@@ -55,8 +56,13 @@ __all__ = [
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 """The course's TOML configs, package data (a non-editable install has them)."""
 
-WORLDS = {"course": {"minutes": 60.0, "seed": 0}, "beta": {"minutes": 20.0, "seed": 0}}
-"""The synthetic worlds of the course: ``prepare_synthetic(**WORLDS[name])``, pelvis frame."""
+WORLDS = {
+    "course": {"minutes": 60.0, "seed": 0, "frame": "pelvis"},
+    "beta": {"minutes": 20.0, "seed": 0, "frame": "pelvis"},
+    "course_headset": {"minutes": 60.0, "seed": 0, "frame": "headset"},
+}
+"""The synthetic worlds of the course: ``prepare_synthetic(**WORLDS[name])``. ``course_headset`` is the course
+world in the headset frame (no pelvis needed at run time: what a live stream has, ``hmd stream``)."""
 
 BETAS = (1e-4, 0.01, 0.1, 1.0, 5.0)
 """The paper's beta grid (Section 5.2)."""
@@ -96,7 +102,7 @@ def course_world(name: str = "course", cache_dir: str | Path | None = None) -> P
     """The prepared (cached) synthetic world ``name`` of :data:`WORLDS`."""
     if name not in WORLDS:
         raise ConfigError(f"course world: unknown world {name!r}; choose one of {', '.join(WORLDS)}")
-    return prepare_synthetic(**WORLDS[name], frame="pelvis", cache_dir=cache_dir)
+    return prepare_synthetic(**WORLDS[name], cache_dir=cache_dir)
 
 
 def _beta_name(setting: int, beta: float) -> str:
@@ -121,6 +127,11 @@ def course_runs(config_dir: str | Path | None = None) -> dict[str, CourseRun]:
             name=f"course_model4_{objective}", objective=objective, max_epochs=15
         )
         runs[f"model4_{objective}"] = CourseRun(f"model4_{objective}", "course", c, decoder_from="model0")
+    runs["model2_headset"] = CourseRun(
+        "model2_headset",
+        "course_headset",
+        runs["model2"].config.replace(name="course_model2_headset", frame="headset"),
+    )
     runs["mlp16"] = CourseRun("mlp16", "course", options=dict(MLP_OPTIONS))
     base = RunConfig.from_toml(config_dir / "beta_grid.toml")
     for setting, betas in ((0, BETAS + BETAS_BEYOND), (1, BETAS)):
@@ -267,7 +278,7 @@ def train_course(
         if world_minutes is not None:
             world["minutes"] = float(world_minutes)
         if run.world not in worlds:
-            worlds[run.world] = prepare_synthetic(**world, frame="pelvis", cache_dir=cache_dir)
+            worlds[run.world] = prepare_synthetic(**world, cache_dir=cache_dir)
         data = worlds[run.world]
         start = time.perf_counter()
         if run.kind == "vae":

@@ -195,3 +195,28 @@ def test_other_device_rates(unity_log, rate):
     err = (a[..., :3, 3] - b[..., :3, 3]).norm(dim=-1)
     assert err[frames.valid].max() < 0.004
     assert frames.num_frames == int(float(log.times[-1] - log.times[0]) * 30 + 1e-9) + 1  # 2.5 s: 75 or 76
+
+
+def test_the_shipped_headset_model_streams_a_device_log_to_a_body():
+    """course model2_headset (trained in the headset frame) from an OpenXR device log of unseen synthetic
+    motion (90 Hz, jitter, a 2 s left-hand dropout held): within 3 cm MPJPE, where the pelvis-frame course
+    models reach 7-10 cm (docs/headset.md); measured 1.8-2.6 cm over three 30 s sequences."""
+    from hmdlib.course import course_model
+    from hmdlib.data.synthetic import generate_sequence
+    from hmdlib.skeleton import LEGS
+
+    torch.set_num_threads(1)
+    model = course_model("model2_headset")
+    sequence = generate_sequence(
+        20.0, 1000, fps=120.0
+    )  # the seed of examples/headset_accuracy.py's first row
+    truth = sequence.global_poses().double()[::4]
+    log = device_log_from_motion(sequence, "openxr", dropouts=(("left", 8.0, 10.0),), seed=0)
+    frames = headset_input(log)
+    bodies = stream_bodies(model, frames, frame="headset")
+    n = min(bodies.shape[0], truth.shape[0])
+    a = canonical_transform_from_reference(frames.poses[0, 0]) @ bodies[:n]
+    b = canonical_transform_from_reference(truth[0, 15]) @ truth[:n]
+    err = (a[15:, :, :3, 3] - b[15:, :, :3, 3]).norm(dim=-1)  # from a full 16-frame history on
+    assert err.mean() < 0.03, f"MPJPE {100 * err.mean():.2f} cm"
+    assert err[:, list(LEGS)].mean() < 0.05
