@@ -27,11 +27,12 @@ The graph does not validate its input (an engine would check in its own code): :
 runs the same checks as :class:`StreamingPredictor` (its ``_check_frame``) before anything runs, and a
 rejected frame leaves the history unchanged.
 
-Exporter: the TorchScript-based ``torch.onnx.export(..., dynamo=False)``, opset 17. The packed core is
-straight-line tensor code at fixed shapes, which tracing captures exactly, in about a second. The dynamo
-exporter (``dynamo=True``, torch.export + onnxscript) also exports it, in 26 s, printing its progress, with
-the same latency in onnxruntime; torch 2.13 marks the TorchScript exporter deprecated, so should a later
-torch drop it, ``dynamo=True`` is the one-line change (docs/models.md#onnx-export). Two parts of the TorchScript core
+Exporter: by default the TorchScript-based ``torch.onnx.export(..., dynamo=False)``, opset 17. The packed
+core is straight-line tensor code at fixed shapes, which tracing captures exactly, in about a second, with
+no package beyond onnx. ``export_streaming_onnx(..., dynamo=True)`` uses the dynamo exporter (torch.export +
+onnxscript, opset 18; 5-25 s, its progress output swallowed) for the same module; tested to the same
+tolerances, and within noise as fast in onnxruntime (docs/models.md#onnx-export). torch 2.13 marks the
+TorchScript exporter deprecated: should a later torch drop it, ``dynamo=True`` is the way on. Two parts of the TorchScript core
 are rewritten for ONNX: the kernel-3 convolutions' ``as_strided`` im2col view (ONNX has no strided view) is
 one row gather, and the canonical frame, computed on the host from six scalars by StreamingPredictor, is a
 few graph operators (:func:`_canonical_frame_graph`).
@@ -39,6 +40,7 @@ few graph operators (:func:`_canonical_frame_graph`).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import io
 import json
@@ -56,10 +58,13 @@ from hmdlib.models.vae import HmdVAE
 
 Tensor = torch.Tensor
 
-__all__ = ["OPSET", "export_streaming_onnx", "OnnxStreamingPredictor"]
+__all__ = ["OPSET", "DYNAMO_OPSET", "export_streaming_onnx", "OnnxStreamingPredictor"]
 
 OPSET = 17
 """The ONNX opset of the exported graph (LayerNormalization needs 17)."""
+
+DYNAMO_OPSET = 18
+"""The lowest opset of the dynamo exporter's graph (its Split has no adapter down to 17)."""
 
 _META_KEY = "hmdlib.streaming"
 
@@ -145,18 +150,24 @@ class _OnnxStep(torch.nn.Module):
 
 
 def export_streaming_onnx(
-    model: HmdVAE, path: str | os.PathLike, canonicalize: str | None = None, opset: int = OPSET
+    model: HmdVAE,
+    path: str | os.PathLike,
+    canonicalize: str | None = None,
+    opset: int | None = None,
+    dynamo: bool = False,
 ) -> Path:
     """Write the streaming step of ``model`` as an ONNX graph (module docstring: inputs, outputs, state).
 
     model: an :class:`HmdVAE` of setting 1..4 in float32 (any device: the graph is built from a CPU copy of
         its weights, a snapshot). canonicalize: ``None`` (poses in the model's frame) or ``"headset"``
         (world coordinates in and out, for a model trained in the headset frame), as for
-        :class:`StreamingPredictor`. opset: at least 17.
+        :class:`StreamingPredictor`. opset: at least 17 (default) for the TorchScript-based exporter, 18
+        (default) for ``dynamo=True``. dynamo: use torch's dynamo exporter (torch.export + onnxscript,
+        about 5-25 s against 1 s; module docstring) instead of the TorchScript-based one.
     -> ``path``, written atomically (:mod:`hmdlib.atomic_write`); the graph's metadata records the setting,
     the history length and ``canonicalize`` for :class:`OnnxStreamingPredictor`.
     Raises :class:`~hmdlib.errors.ConfigError` for what cannot be exported (setting 0, another dtype, an
-    unknown ``canonicalize``, an opset below 17, not an HmdVAE).
+    unknown ``canonicalize``, too low an opset, not an HmdVAE).
     """
     if not isinstance(model, HmdVAE):
         raise ConfigError(f"export_streaming_onnx: model must be an HmdVAE, got {type(model).__name__}")
@@ -175,12 +186,20 @@ def export_streaming_onnx(
             f"export_streaming_onnx: the graph is float32; the model is {str(dtype).removeprefix('torch.')} "
             "(export a float32 copy: model.float())"
         )
-    if not isinstance(opset, int) or opset < OPSET:
-        raise ConfigError(f"export_streaming_onnx: opset must be an integer >= {OPSET}, got {opset!r}")
+    lowest = DYNAMO_OPSET if dynamo else OPSET
+    opset = lowest if opset is None else opset
+    if not isinstance(opset, int) or opset < lowest:
+        exporter = "the dynamo exporter" if dynamo else "the TorchScript-based exporter"
+        raise ConfigError(
+            f"export_streaming_onnx: opset must be an integer >= {lowest} for {exporter}, got {opset!r}"
+        )
     try:
         import onnx
+
+        if dynamo:
+            import onnxscript  # noqa: F401
     except ImportError as e:
-        raise ImportError("export_streaming_onnx needs onnx: pip install 'hmdlib[onnx]'") from e
+        raise ImportError(f"export_streaming_onnx needs {e.name}: pip install 'hmdlib[onnx]'") from e
     was_training = model.training
     cpu_model = model if next(model.parameters()).device.type == "cpu" else _cpu_copy(model)
     try:
@@ -191,23 +210,22 @@ def export_streaming_onnx(
         args = (frame, torch.zeros(T, 3, 4, 4)) if T else (frame,)
         inputs = ["head_and_hands", "history"] if T else ["head_and_hands"]
         outputs = ["body", "next_history"] if T else ["body"]
-        buffer = io.BytesIO()
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
             warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter (module docstring)
             warnings.simplefilter("ignore", FutureWarning)
-            torch.onnx.export(
-                step,
-                args,
-                buffer,
-                input_names=inputs,
-                output_names=outputs,
-                opset_version=opset,
-                dynamo=False,
-            )
+            names = dict(input_names=inputs, output_names=outputs, opset_version=opset)
+            if dynamo:
+                # it reports its progress on stdout; library code never prints
+                with contextlib.redirect_stdout(io.StringIO()):
+                    program = torch.onnx.export(step, args, None, dynamo=True, verbose=False, **names)
+                graph = program.model_proto
+            else:
+                buffer = io.BytesIO()
+                torch.onnx.export(step, args, buffer, dynamo=False, **names)
+                graph = onnx.load_from_string(buffer.getvalue())
     finally:
         model.train(was_training)
-    graph = onnx.load_from_string(buffer.getvalue())
     meta = {"setting": model.setting, "history": T, "canonicalize": canonicalize, "opset": opset}
     entry = graph.metadata_props.add()
     entry.key, entry.value = _META_KEY, json.dumps(meta)

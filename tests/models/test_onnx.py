@@ -24,7 +24,12 @@ pytest.importorskip(
 from hmdlib.errors import ConfigError, StreamingInputError  # noqa: E402
 from hmdlib.geometry import se3  # noqa: E402
 from hmdlib.models import StreamingPredictor, build_model  # noqa: E402
-from hmdlib.models.onnx_export import OPSET, OnnxStreamingPredictor, export_streaming_onnx  # noqa: E402
+from hmdlib.models.onnx_export import (  # noqa: E402
+    DYNAMO_OPSET,
+    OPSET,
+    OnnxStreamingPredictor,
+    export_streaming_onnx,
+)
 from hmdlib.training import RunConfig  # noqa: E402
 from tests.models.test_streaming_inputs import TINY, bad_inputs, stream_poses  # noqa: E402
 
@@ -101,6 +106,20 @@ def test_onnx_stream_equals_streaming_predictor(exported, setting, canonicalize)
         assert_same_body(onnx_stream.step(poses[t]), fresh.step(poses[t]), f"frame {t} after reset")
 
 
+def test_dynamo_exporter_gives_the_same_stream(tmp_path, capsys):
+    """The dynamo exporter (torch.export + onnxscript, opset 18), the way on should torch drop the TorchScript
+    one: the same bodies for the sequence model in world coordinates, and nothing printed."""
+    pytest.importorskip("onnxscript", reason="needs onnxscript (the 'onnx' extra) for the dynamo exporter")
+    model = tiny_model(4, "headset")
+    path = export_streaming_onnx(model, tmp_path / "dynamo.onnx", "headset", dynamo=True)
+    assert capsys.readouterr().out == ""
+    onnx_stream = OnnxStreamingPredictor(path, threads=1)
+    reference = StreamingPredictor(model, canonicalize="headset")
+    poses = world_stream("headset")
+    for t in range(FRAMES):
+        assert_same_body(onnx_stream.step(poses[t]), reference.step(poses[t]), f"dynamo, frame {t}")
+
+
 @pytest.mark.parametrize("setting", [1, 4])
 def test_features_input_in_the_model_frame(exported, setting):
     onnx_stream = OnnxStreamingPredictor(exported(setting, None))
@@ -144,6 +163,7 @@ def test_unsupported_exports_are_clear_errors(tmp_path):
         (build_model(RunConfig(setting=0, **TINY)), {}, "setting 0"),
         (model1, {"canonicalize": "pelvis"}, "canonicalize"),
         (model1, {"opset": 13}, f">= {OPSET}"),
+        (model1, {"opset": OPSET, "dynamo": True}, f">= {DYNAMO_OPSET} for the dynamo exporter"),
         (build_model(RunConfig(setting=1, **TINY)).double(), {}, "float64"),
         (torch.nn.Linear(2, 2), {}, "HmdVAE"),
     ]
