@@ -31,3 +31,4 @@ dependencies:
       - ray>=2.40  # the sweep's Ray backend (the optional extra "ray"); on PyPI as ray
       - onnx>=1.17  # the optional extra "onnx": the streaming step exported to ONNX
       - onnxruntime>=1.20
+      - onnxscript>=0.5  # the dynamo exporter (export_streaming_onnx(..., dynamo=True))
