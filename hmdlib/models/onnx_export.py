@@ -44,6 +44,7 @@ import contextlib
 import copy
 import io
 import json
+import logging
 import os
 import warnings
 from pathlib import Path
@@ -216,8 +217,9 @@ def export_streaming_onnx(
             warnings.simplefilter("ignore", FutureWarning)
             names = dict(input_names=inputs, output_names=outputs, opset_version=opset)
             if dynamo:
-                # it reports its progress on stdout; library code never prints
-                with contextlib.redirect_stdout(io.StringIO()):
+                # it reports its progress on stdout and logs the torchvision ops it skips: library code
+                # never prints
+                with contextlib.redirect_stdout(io.StringIO()), _quiet_logger("torch.onnx"):
                     program = torch.onnx.export(step, args, None, dynamo=True, verbose=False, **names)
                 graph = program.model_proto
             else:
@@ -236,6 +238,18 @@ def export_streaming_onnx(
     )
     onnx.checker.check_model(graph)
     return atomic_write_bytes(path, graph.SerializeToString())
+
+
+@contextlib.contextmanager
+def _quiet_logger(name: str):
+    """Raise a logger to ERROR for the block (its children inherit the level), then restore it."""
+    logger = logging.getLogger(name)
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def _cpu_copy(model: HmdVAE) -> HmdVAE:

@@ -112,7 +112,8 @@ def test_dynamo_exporter_gives_the_same_stream(tmp_path, capsys):
     pytest.importorskip("onnxscript", reason="needs onnxscript (the 'onnx' extra) for the dynamo exporter")
     model = tiny_model(4, "headset")
     path = export_streaming_onnx(model, tmp_path / "dynamo.onnx", "headset", dynamo=True)
-    assert capsys.readouterr().out == ""
+    printed = capsys.readouterr()
+    assert printed.out == "" and "torchvision" not in printed.err
     onnx_stream = OnnxStreamingPredictor(path, threads=1)
     reference = StreamingPredictor(model, canonicalize="headset")
     poses = world_stream("headset")
