@@ -13,8 +13,8 @@ world coordinates (``canonicalize="headset"``, models in the headset frame), for
   benchmarks/bench_models.py's naive way (paper-sized model only);
 * ``StreamingPredictor`` eager and ``jit=True`` (``torch.jit.trace`` + ``freeze``);
 * ``OnnxStreamingPredictor``: the graph of :func:`hmdlib.models.onnx_export.export_streaming_onnx` run by
-  onnxruntime, with the same input checks (the whole step a caller sees), and the bare
-  ``InferenceSession.run`` on the same inputs (what a game engine calling onnxruntime from C++ would pay,
+  onnxruntime, with the same input checks (the whole step a caller sees), the same with the graph of the
+  dynamo exporter (``dynamo=True``), and the bare ``InferenceSession.run`` on the same inputs (what a game engine calling onnxruntime from C++ would pay,
   less its own per-call overhead).
 
 Every candidate is checked against the eager step before timing. *Alone*: each candidate's steps back to
@@ -95,7 +95,14 @@ def candidates(folder: Path) -> dict:
         def bare(x, session=session, history=history):
             return session.run(None, {"head_and_hands": x.numpy(), "history": history})
 
-        steps = {"eager": eager.step, "jit": jit.step, "onnxruntime": ort_step.step}
+        dynamo_path = export_streaming_onnx(model, folder / f"{label}-dynamo.onnx", "headset", dynamo=True)
+        dynamo_step = OnnxStreamingPredictor(dynamo_path, threads=1)
+        steps = {
+            "eager": eager.step,
+            "jit": jit.step,
+            "onnxruntime": ort_step.step,
+            "onnxruntime, dynamo graph": dynamo_step.step,
+        }
         if label == "paper-sized":
             steps = {"naive": naive_world(model), **steps}
         reference = StreamingPredictor(model, canonicalize="headset")
