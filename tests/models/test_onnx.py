@@ -2,7 +2,8 @@
 StreamingPredictor: per-frame (settings 1, 3) and sequence models (settings 2, 4), in the model's frame and in
 world coordinates, over a 40-frame stream whose first 15 frames see a history padded with the first frame;
 bad frames give StreamingPredictor's own errors and leave the state as it was; what cannot be exported is a
-ConfigError. Tiny models built here (as tests/models/test_streaming_inputs.py); about 10 s in all.
+ConfigError. Tiny models built here (as tests/models/test_streaming_inputs.py); 20-40 s in all on the loaded 2-core
+machine, most of it imports and the one dynamo export.
 """
 
 from __future__ import annotations
