@@ -17,12 +17,18 @@ Closed forms use small-angle Taylor branches whose threshold depends on the dtyp
 
 from __future__ import annotations
 
-import roma
 import torch
 
 from hmdlib.errors import GeometryError
 
 Tensor = torch.Tensor
+
+
+def _roma():
+    # imported on first use: roma imports torch._dynamo, about 2 s that most programs (and notebook kernels) skip
+    import roma
+
+    return roma
 
 __all__ = [
     "hat",
@@ -123,13 +129,13 @@ def exp(phi: Tensor) -> Tensor:
 
 def matrix_to_quaternion(R: Tensor) -> Tensor:
     """Unit quaternion ``(x, y, z, w)`` with ``w >= 0``, by Shepperd's method (roma). R: [..., 3, 3] -> [..., 4]."""
-    q = roma.rotmat_to_unitquat(R)
+    q = _roma().rotmat_to_unitquat(R)
     return torch.where(q[..., 3:4] < 0, -q, q)
 
 
 def quaternion_to_matrix(q: Tensor) -> Tensor:
     """Rotation matrix of a unit quaternion ``(x, y, z, w)``. q: [..., 4] -> [..., 3, 3]."""
-    return roma.unitquat_to_rotmat(q)
+    return _roma().unitquat_to_rotmat(q)
 
 
 def log(R: Tensor) -> Tensor:
@@ -269,9 +275,9 @@ def euler_to_matrix(convention: str, angles: Tensor, degrees: bool = False) -> T
     Upper-case axes (``"ZXY"``) are intrinsic, as in BVH channel order: ``R = R_Z(a0) R_X(a1) R_Y(a2)``.
     angles: [..., len(convention)] -> [..., 3, 3]
     """
-    return roma.euler_to_rotmat(convention, angles, degrees=degrees)
+    return _roma().euler_to_rotmat(convention, angles, degrees=degrees)
 
 
 def project_to_so3(M: Tensor) -> Tensor:
     """Closest rotation in Frobenius norm (SVD, det fixed to +1). [..., 3, 3] -> [..., 3, 3]"""
-    return roma.special_procrustes(M)
+    return _roma().special_procrustes(M)
