@@ -172,6 +172,43 @@ def weight_traffic(repeats: int) -> list[tuple[float, float]]:
     return out
 
 
+def time_steps(candidates: dict, frames: list, repeats: int, rounds: int) -> dict[str, dict[str, list]]:
+    """Per step of each ``candidates[name](frame)``: :func:`summary` per round, ``alone`` (each candidate's
+    ``repeats`` steps back to back) and ``interleaved`` (frame by frame, candidates in turn), after a warm-up."""
+    for fn in candidates.values():
+        for f in frames:
+            fn(f)  # warm-up
+    results: dict[str, dict[str, list[tuple[float, float, float]]]] = {
+        mode: {name: [] for name in candidates} for mode in ("alone", "interleaved")
+    }
+    for _ in range(rounds):
+        # alone: each candidate runs `repeats` steps back to back (a dedicated inference thread, warm caches)
+        for name, fn in candidates.items():
+            wall, cpu = [], []
+            for i in range(repeats):
+                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+                fn(frames[i % len(frames)])
+                c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+                wall.append((t1 - t0) / 1e3)
+                cpu.append((c1 - c0) / 1e3)
+            results["alone"][name].append(summary(wall, cpu))
+        # interleaved frame by frame: the other candidates' weights evict this one's from the caches, as
+        # other work on the core would between two frames of a real application
+        walls: dict[str, list[float]] = {name: [] for name in candidates}
+        cpus: dict[str, list[float]] = {name: [] for name in candidates}
+        for i in range(repeats):
+            x = frames[i % len(frames)]
+            for name, fn in candidates.items():
+                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+                fn(x)
+                c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+                walls[name].append((t1 - t0) / 1e3)
+                cpus[name].append((c1 - c0) / 1e3)
+        for name in candidates:
+            results["interleaved"][name].append(summary(walls[name], cpus[name]))
+    return results
+
+
 def bench_streaming(repeats: int, rounds: int) -> dict[str, dict[str, list[tuple[float, float, float]]]]:
     """Per mode ("alone", "interleaved") and candidate, one (median, p99, CPU median) per round.
 
@@ -207,38 +244,7 @@ def bench_streaming(repeats: int, rounds: int) -> dict[str, dict[str, list[tuple
         world, world_ref = (StreamingPredictor(model, jit=j, canonicalize="headset") for j in (True, False))
         check = all(torch.allclose(world.step(f), world_ref.step(f), atol=1e-4) for f in frames * 2)
         candidates[f"{label}, {size}: jit=True, canonicalize='headset' (matches eager: {check})"] = world.step
-    for fn in candidates.values():
-        for f in frames:
-            fn(f)  # warm-up
-    results: dict[str, dict[str, list[tuple[float, float, float]]]] = {
-        mode: {name: [] for name in candidates} for mode in ("alone", "interleaved")
-    }
-    for _ in range(rounds):
-        # alone: each candidate runs `repeats` steps back to back (a dedicated inference thread, warm caches)
-        for name, fn in candidates.items():
-            wall, cpu = [], []
-            for i in range(repeats):
-                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-                fn(frames[i % len(frames)])
-                c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
-                wall.append((t1 - t0) / 1e3)
-                cpu.append((c1 - c0) / 1e3)
-            results["alone"][name].append(summary(wall, cpu))
-        # interleaved frame by frame: the other candidates' weights evict this one's from the caches, as
-        # other work on the core would between two frames of a real application
-        walls: dict[str, list[float]] = {name: [] for name in candidates}
-        cpus: dict[str, list[float]] = {name: [] for name in candidates}
-        for i in range(repeats):
-            x = frames[i % len(frames)]
-            for name, fn in candidates.items():
-                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-                fn(x)
-                c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
-                walls[name].append((t1 - t0) / 1e3)
-                cpus[name].append((c1 - c0) / 1e3)
-        for name in candidates:
-            results["interleaved"][name].append(summary(walls[name], cpus[name]))
-    return results
+    return time_steps(candidates, frames, repeats, rounds)
 
 
 def main() -> None:

@@ -30,13 +30,12 @@ import argparse
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_models import random_batch, summary, weight_megabytes  # noqa: E402
+from bench_models import random_batch, time_steps, weight_megabytes  # noqa: E402
 
 from hmdlib.data.preprocess import canonical_transform_from_reference  # noqa: E402
 from hmdlib.geometry import se3  # noqa: E402
@@ -118,31 +117,7 @@ def candidates(folder: Path) -> dict:
 
 
 def measure(steps: dict, repeats: int, rounds: int) -> dict:
-    frames = world_frames()
-    results = {mode: {key: [] for key in steps} for mode in ("alone", "interleaved")}
-    for _ in range(rounds):
-        for key, fn in steps.items():
-            wall, cpu = [], []
-            for i in range(repeats):
-                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-                fn(frames[i % len(frames)])
-                c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
-                wall.append((t1 - t0) / 1e3)
-                cpu.append((c1 - c0) / 1e3)
-            results["alone"][key].append(summary(wall, cpu))
-        walls = {key: [] for key in steps}
-        cpus = {key: [] for key in steps}
-        for i in range(repeats):
-            x = frames[i % len(frames)]
-            for key, fn in steps.items():
-                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-                fn(x)
-                c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
-                walls[key].append((t1 - t0) / 1e3)
-                cpus[key].append((c1 - c0) / 1e3)
-        for key in steps:
-            results["interleaved"][key].append(summary(walls[key], cpus[key]))
-    return results
+    return time_steps(steps, world_frames(), repeats, rounds)
 
 
 def main() -> None:
