@@ -22,18 +22,10 @@ ray = pytest.importorskip(
 from hmdlib.cli import main  # noqa: E402
 from hmdlib.experiments import SweepGrid, base_config, expand_grid, run_sweep  # noqa: E402
 from hmdlib.experiments.ray_backend import RayOptions, connect  # noqa: E402
+from tests.test_sweep import TINY as LOCAL_TINY  # noqa: E402
 
-TINY = {
-    "data_source": "synthetic",
-    "data_minutes": 2.0,  # the smallest synthetic set with validation and test windows
-    "hidden_dim": 16,
-    "sequence_channels": 8,
-    "batch_size": 512,
-    "lr": 0.003,
-    "max_epochs": 2,  # two, so that a worker can be killed between the epochs
-    "patience": 0,
-    "device": "cpu",
-}
+# test_sweep's tiny runs, for two epochs, so that a worker can be killed between them
+TINY = {**LOCAL_TINY, "lr": 0.003, "max_epochs": 2}
 GRID = SweepGrid(models=(0, 1, 3), latent_dims=(4,), blocks=(1,), betas=(0.1,))
 M0, M1, M3 = "m0_d4_n1_b0.1", "m1_d4_n1_b0.1", "m3_d4_n1_b0.1"
 # columns that name the run's folder or time it: they differ between two sweeps into two folders
