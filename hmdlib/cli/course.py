@@ -4,7 +4,8 @@
     hmd course train [NAME ...] [--out DIR]  # the committed recipe: train (resumable) and export
     hmd course export [NAME ...]             # export finished training runs again (no training)
     hmd course check [NAME ...] [--full]     # reload each shipped model and recompute its metrics
-    hmd course mcmc [INPUT ...] [--out DIR]  # notebook 05's converged MCMC chains on the shipped models
+    hmd course mcmc [INPUT ...] [--sampler emcee nuts hmc] [--out DIR]
+                                             # notebook 05's converged MCMC chains on the shipped models
 
 ``train`` trains into ``<cache>/course-train/<name>`` (an interrupted run continues where it stopped) and
 exports to ``hmdlib/course/weights`` (or ``--out``). Runs that freeze model 0's decoder are ordered after
@@ -46,7 +47,14 @@ def add_parser(subparsers) -> None:
     m.add_argument("--out", type=Path, default=None, help="export folder (default: the package's weights)")
     m.add_argument("--cache-dir", type=Path, default=None)
     m.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the decoder is small)")
-    m.add_argument("--progress", action="store_true", help="emcee's progress bars on stderr")
+    m.add_argument(
+        "--sampler",
+        nargs="+",
+        default=["emcee"],
+        choices=["emcee", "nuts", "hmc"],
+        help="samplers to run, one after another (default: emcee)",
+    )
+    m.add_argument("--progress", action="store_true", help="the samplers' progress bars on stderr")
     m.set_defaults(func=run_mcmc)
     ls = sub.add_parser("list", help="list the shipped models")
     ls.set_defaults(func=run_list)
@@ -84,13 +92,17 @@ def run_mcmc(args) -> int:
     from hmdlib.course.chains import train_chains
 
     torch.set_num_threads(max(1, args.threads))
-    train_chains(
-        args.names or None,
-        args.out,
-        args.cache_dir,
-        progress=args.progress,
-        on_done=lambda n, s: print(f"{n}: chains exported ({s:.0f} s)", flush=True),
-    )
+    for sampler in args.sampler:
+        train_chains(
+            args.names or None,
+            args.out,
+            args.cache_dir,
+            progress=args.progress,
+            on_done=lambda n, s, sampler=sampler: print(
+                f"{n}: {sampler} chains exported ({s:.0f} s)", flush=True
+            ),
+            sampler=sampler,
+        )
     return 0
 
 

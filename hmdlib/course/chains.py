@@ -18,6 +18,12 @@ checked whenever they are loaded (:func:`load_chains`):
   machine and compares it with the stored values (the notebook prints the check).
 
 ``load_chains(..., run=True)`` (the notebook's ``RUN_MCMC``) runs the same recipe live instead.
+
+The same recipe runs the gradient-based samplers on the same target (``hmd course mcmc --sampler nuts hmc``):
+Pyro's NUTS and HMC (:func:`~hmdlib.inference.run_hmc`), :data:`HAMILTONIAN_SETTINGS` (4 chains from the same
+q draws, 400 warm-up + 1100 kept iterations), shipped as ``nuts_<input>`` / ``hmc_<input>`` with every
+iteration's statistics (gradient counts, energy, divergences), so that notebook 05 can compare the samplers
+by what each costs to reach R-hat < 1.01.
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ from hmdlib.inference import (
     MCMCResult,
     initial_from_samples,
     run_emcee,
+    run_hmc,
     split_rhat,
 )
 from hmdlib.models.predict import predict_frames
@@ -59,6 +66,8 @@ from hmdlib.training.checkpoint import code_version
 __all__ = [
     "MCMC_INPUTS",
     "MCMC_SETTINGS",
+    "HAMILTONIAN_SETTINGS",
+    "SAMPLERS",
     "MCMCInput",
     "mcmc_inputs",
     "mcmc_moves",
@@ -83,6 +92,24 @@ MCMC_SETTINGS: dict[str, Any] = {
     "start_model": "model3",  # whose q starts the walkers (model 0's decoder, encodes x_hh)
 }
 """The recipe's sampler settings: 60 autocorrelation times (tau about 180 steps) after the burn-in."""
+
+HAMILTONIAN_SETTINGS: dict[str, Any] = {
+    "num_chains": 4,  # independent chains: R-hat across them
+    "warmup_steps": 400,  # step size (dual averaging) and diagonal mass matrix adapted, then discarded
+    "num_samples": 1100,
+    "target_accept_prob": 0.8,
+    "max_tree_depth": 8,  # NUTS: at most 255 leapfrog steps per iteration
+    "num_q_samples": 256,
+    "seed": 0,
+    "decoder_model": "model0",
+    "start_model": "model3",
+}
+"""NUTS and HMC (HMC's trajectory pi/2 with 50 % jitter, :func:`~hmdlib.inference.run_hmc`'s default):
+the chains start at draws of model 3's q picked as emcee's walkers are."""
+
+SAMPLERS = ("emcee", "nuts", "hmc")
+"""The samplers of the recipe: emcee's ensemble (:data:`MCMC_SETTINGS`), Pyro's NUTS and HMC
+(:data:`HAMILTONIAN_SETTINGS`)."""
 
 INPUT_ATOL = 1e-4
 """Entries of the observed (4, 4) poses must agree with the stored ones to this (m, and rotation entries)."""
@@ -152,28 +179,56 @@ def mcmc_inputs(data) -> dict[str, MCMCInput]:
     return out
 
 
-def _check_settings(settings: dict) -> dict:
-    unknown = set(settings) - set(MCMC_SETTINGS)
+def _check_sampler(sampler: str) -> None:
+    if sampler not in SAMPLERS:
+        raise ConfigError(f"MCMC sampler {sampler!r} unknown; choose from {', '.join(SAMPLERS)}")
+
+
+def _check_settings(settings: dict, sampler: str = "emcee") -> dict:
+    _check_sampler(sampler)
+    defaults = MCMC_SETTINGS if sampler == "emcee" else HAMILTONIAN_SETTINGS
+    unknown = set(settings) - set(defaults)
     if unknown:
-        raise ConfigError(f"MCMC settings: unknown keys {sorted(unknown)}; known: {sorted(MCMC_SETTINGS)}")
-    return {**MCMC_SETTINGS, **settings}
+        raise ConfigError(f"{sampler} settings: unknown keys {sorted(unknown)}; known: {sorted(defaults)}")
+    return {**defaults, **settings}
 
 
 def run_input_chains(
-    start_model, data, mcmc_input: MCMCInput, settings: dict | None = None, progress: bool = False
+    start_model,
+    data,
+    mcmc_input: MCMCInput,
+    settings: dict | None = None,
+    progress: bool = False,
+    sampler: str = "emcee",
 ) -> list[MCMCResult]:
-    """The recipe for one input: ``num_runs`` emcee runs on ``HeadHandsLatentPosterior`` of
-    ``start_model``'s decoder, the walkers drawn from its q at the input's frame; compact results.
+    """The recipe for one input on ``HeadHandsLatentPosterior`` of ``start_model``'s decoder, started from
+    draws of its q at the input's frame (from a generator seeded ``seed``, the same for every sampler).
 
-    Run ``r`` starts from ``initial_from_samples(q draws, W, default_rng(seed + r))`` and is seeded
-    ``seed + r``; the q draws come from a generator seeded ``seed`` (the same for every run).
+    emcee: ``num_runs`` compact runs; run ``r`` starts from ``initial_from_samples(q draws, W,
+    default_rng(seed + r))`` and is seeded ``seed + r``. nuts / hmc: one result of ``num_chains`` independent
+    chains started from ``initial_from_samples(q draws, C, default_rng(seed))``, seeded ``seed``, warm-up kept
+    (its statistics count what the samplers cost).
     """
-    s = _check_settings(settings or {})
+    s = _check_settings(settings or {}, sampler)
     _, q = predict_frames(start_model, data.test, [mcmc_input.window], [mcmc_input.frame])
     g = torch.Generator().manual_seed(s["seed"])
     with torch.no_grad():
         z = q.loc + q.scale * torch.randn(s["num_q_samples"], start_model.latent_dim, generator=g)
     target = HeadHandsLatentPosterior(start_model.decode, mcmc_input.observed, start_model.latent_dim)
+    if sampler != "emcee":
+        initial = initial_from_samples(z, s["num_chains"], np.random.default_rng(s["seed"]))
+        result = run_hmc(
+            target,
+            initial,
+            num_samples=s["num_samples"],
+            warmup_steps=s["warmup_steps"],
+            kernel=sampler,
+            seed=s["seed"],
+            target_accept_prob=s["target_accept_prob"],
+            max_tree_depth=s["max_tree_depth"],
+            progress=progress,
+        )
+        return [result]
     return [
         run_emcee(
             target.log_prob,
@@ -196,8 +251,32 @@ def _models_of(settings: dict, folder) -> dict[str, str]:
     }
 
 
-def _file_name(name: str) -> str:
-    return f"mcmc_{name}"
+def _file_name(name: str, sampler: str = "emcee") -> str:
+    return f"mcmc_{name}" if sampler == "emcee" else f"{sampler}_{name}"
+
+
+def _diagnostics(runs: list[MCMCResult], sampler: str) -> dict[str, Any]:
+    if sampler == "emcee":
+        chains = np.stack([r.samples for r in runs])
+        return {
+            "max_autocorr_time": float(max(r.autocorr_time.max() for r in runs)),
+            "chains_longer_than_50_tau": bool(all(r.autocorr_reliable for r in runs)),
+            "min_effective_sample_size": float(min(r.effective_sample_size.min() for r in runs)),
+            "split_rhat_max": float(split_rhat(chains).max()),
+            "acceptance": float(np.mean([r.acceptance_fraction.mean() for r in runs])),
+        }
+    (r,) = runs
+    d = r.diagnostics()
+    kept = slice(r.burn_in, None)
+    return {
+        "rhat_max": float(d["rhat"].max()),
+        "ess_bulk_min": float(d["ess_bulk"].min()),
+        "ess_tail_min": float(d["ess_tail"].min()),
+        "gradient_evaluations": int(r.num_gradient_evaluations),
+        "divergences": int(r.sample_stats["diverging"][kept].sum()),
+        "step_size": [float(x) for x in r.adaptation["step_size"]],
+        "mean_leapfrog_steps": float(r.sample_stats["n_steps"][kept].mean()),
+    }
 
 
 def train_chains(
@@ -207,12 +286,14 @@ def train_chains(
     settings: dict | None = None,
     progress: bool = False,
     on_done: Callable[[str, float], None] | None = None,
+    sampler: str = "emcee",
 ) -> list[str]:
-    """``hmd course mcmc``: run the chains of ``names`` (default both inputs) on the shipped models and
-    write ``mcmc_<name>.pt`` + ``.json`` to ``out_dir`` (default the package's weights folder)."""
+    """``hmd course mcmc``: run ``sampler``'s chains of ``names`` (default both inputs) on the shipped models
+    and write ``mcmc_<name>`` (emcee) or ``<sampler>_<name>`` ``.pt`` + ``.json`` to ``out_dir`` (default the
+    package's weights folder)."""
     from hmdlib.course.loading import load_course_model  # loading imports the recipe, which is ours
 
-    s = _check_settings(settings or {})
+    s = _check_settings(settings or {}, sampler)
     names = list(names or MCMC_INPUTS)
     unknown = [n for n in names if n not in MCMC_INPUTS]
     if unknown:
@@ -223,9 +304,8 @@ def train_chains(
     inputs = mcmc_inputs(data)
     for name in names:
         start = time.perf_counter()
-        runs = run_input_chains(model, data, inputs[name], s, progress)
+        runs = run_input_chains(model, data, inputs[name], s, progress, sampler)
         wall = time.perf_counter() - start
-        chains = np.stack([r.samples for r in runs])
         manifest = {
             "world": {**WORLDS["course"], "name": "course", "fingerprint": world_fingerprint(data)},
             "input": {
@@ -234,26 +314,29 @@ def train_chains(
                 "activity": inputs[name].activity,
                 "observed": inputs[name].observed.tolist(),
             },
+            "sampler": sampler,
             "settings": s,
-            "moves": "DEMove 0.8, DESnookerMove 0.2",
+            **({"moves": "DEMove 0.8, DESnookerMove 0.2"} if sampler == "emcee" else {}),
             "models_sha256": _models_of(s, out_dir),
             "code_version": code_version(),
             "torch_version": torch.__version__,
-            "emcee_version": emcee.__version__,
+            **_sampler_versions(sampler),
             "wall_time_s": round(wall, 1),
-            "diagnostics": {
-                "max_autocorr_time": float(max(r.autocorr_time.max() for r in runs)),
-                "chains_longer_than_50_tau": bool(all(r.autocorr_reliable for r in runs)),
-                "min_effective_sample_size": float(min(r.effective_sample_size.min() for r in runs)),
-                "split_rhat_max": float(split_rhat(chains).max()),
-                "acceptance": float(np.mean([r.acceptance_fraction.mean() for r in runs])),
-            },
+            "diagnostics": _diagnostics(runs, sampler),
         }
         state = {"runs": [r.state_dict(chain_dtype=torch.float32) for r in runs]}
-        write_shipped(out_dir, _file_name(name), "mcmc", state, manifest, decoder_from=None)
+        write_shipped(out_dir, _file_name(name, sampler), "mcmc", state, manifest, decoder_from=None)
         if on_done is not None:
             on_done(name, wall)
     return names
+
+
+def _sampler_versions(sampler: str) -> dict[str, str]:
+    if sampler == "emcee":
+        return {"emcee_version": emcee.__version__}
+    import pyro
+
+    return {"pyro_version": pyro.__version__}
 
 
 def load_chains(
@@ -264,29 +347,35 @@ def load_chains(
     settings: dict | None = None,
     folder: str | Path | None = None,
     progress: bool = False,
+    sampler: str = "emcee",
 ) -> dict[str, list[MCMCResult]]:
-    """``{input name: [compact MCMCResult per run]}`` of notebook 05's chains.
+    """``{input name: [MCMCResult, ...]}`` of notebook 05's chains: for emcee one compact result per run, for
+    nuts / hmc one result holding all chains (warm-up included).
 
     run=False: the shipped chains, verified (files, models, world and input; see the module docstring);
-    run=True: the recipe run here on ``start_model`` (e.g. a retrained model 3), some minutes.
-    Raises CourseModelError when a shipped file is missing or corrupt, or was run on other models or inputs.
+    run=True: the recipe run here on ``start_model`` (e.g. a retrained model 3), minutes (emcee) to an hour
+    (NUTS). Raises CourseModelError when a shipped file is missing or corrupt, or was run on other models or
+    inputs, ConfigError for an unknown sampler.
     """
+    _check_sampler(sampler)
     names = list(names or MCMC_INPUTS)
     inputs = mcmc_inputs(data)
     if run:
         if start_model is None:
             raise ConfigError("load_chains(run=True) needs the start_model (model 3, its decoder model 0's)")
-        return {n: run_input_chains(start_model, data, inputs[n], settings, progress) for n in names}
+        return {n: run_input_chains(start_model, data, inputs[n], settings, progress, sampler) for n in names}
     out = {}
     for name in names:
-        manifest, payload = read_weights(_file_name(name), folder)
-        what = f"course MCMC chains {name!r}"
+        manifest, payload = read_weights(_file_name(name, sampler), folder)
+        what = f"course {sampler} chains {name!r}"
+        if manifest.get("sampler", "emcee") != sampler:
+            raise CourseModelError(f"{what}: the file holds {manifest.get('sampler')!r} chains")
         check_world(manifest["world"]["fingerprint"], data, what)
         shipped = _models_of(manifest["settings"], folder)
         if shipped != manifest["models_sha256"]:
             raise CourseModelError(
                 f"{what} were run on other models than the shipped {manifest['settings']['decoder_model']} / "
-                f"{manifest['settings']['start_model']}: rerun them with `hmd course mcmc`"
+                f"{manifest['settings']['start_model']}: rerun them with `hmd course mcmc --sampler {sampler}`"
             )
         stored = manifest["input"]
         here = inputs[name]
@@ -297,7 +386,7 @@ def load_chains(
             raise CourseModelError(
                 f"{what}: stored for window {stored['window']} frame {stored['frame']}, but this world's input "
                 f"is window {here.window} frame {here.frame} (or its head and hands differ by more than "
-                f"{INPUT_ATOL}): rerun them with `hmd course mcmc`"
+                f"{INPUT_ATOL}): rerun them with `hmd course mcmc --sampler {sampler}`"
             )
         try:
             out[name] = [MCMCResult.from_state_dict(r) for r in payload["state"]["runs"]]
