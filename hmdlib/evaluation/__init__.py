@@ -1,5 +1,6 @@
-"""Evaluation: the paper's metrics (Eqs. 8-12), the field's metrics, baselines, realism of motion, and the
-test sets a method is scored on (whole datasets or held-out splits, one result per set)."""
+"""Evaluation: the paper's metrics (Eqs. 8-12), the field's metrics, smoothness and the samples' interval
+coverage per body part, baselines, realism of motion, and the test sets a method is scored on (whole datasets
+or held-out splits, one result per set)."""
 
 from hmdlib.evaluation.baselines import (
     BASELINE_FORMAT,
@@ -14,11 +15,19 @@ from hmdlib.evaluation.baselines import (
     load_baseline,
     save_baseline,
 )
+from hmdlib.evaluation.body_parts import BODY_PARTS, PARTS_AND_ALL, mean_by_body_part
 from hmdlib.evaluation.evaluation_sets import (
     EvaluationSet,
     held_out_test_windows,
     import_test_windows,
     select_windows,
+)
+from hmdlib.evaluation.interval_coverage import (
+    IntervalCoverage,
+    expected_interval_coverage,
+    interval_coverage,
+    interval_rank,
+    sample_interval,
 )
 from hmdlib.evaluation.metrics import (
     METRIC_DESCRIPTIONS,
@@ -33,6 +42,7 @@ from hmdlib.evaluation.scoring import (
     format_results_table,
     predict_windows,
 )
+from hmdlib.evaluation.smoothness import derivative_magnitudes, smoothness, smoothness_by_body_part
 
 __all__ = [
     "BASELINE_FORMAT",
@@ -59,4 +69,15 @@ __all__ = [
     "evaluate_method",
     "format_results_table",
     "predict_windows",
+    "BODY_PARTS",
+    "PARTS_AND_ALL",
+    "mean_by_body_part",
+    "IntervalCoverage",
+    "expected_interval_coverage",
+    "interval_coverage",
+    "interval_rank",
+    "sample_interval",
+    "derivative_magnitudes",
+    "smoothness",
+    "smoothness_by_body_part",
 ]

@@ -20,6 +20,12 @@ samples per observation and any leading batch dimensions. All functions are batc
   the rank correlation over examples between spread and error (> 0: more spread where the error is larger).
 * :func:`permutation_test`: p-value of either statistic under the null of equal laws, by re-splitting the
   pooled sample at random: ``p = (1 + #{T_perm >= T_obs}) / (1 + P)``.
+* Two kinds of coverage. :func:`coverage` is a best-of-S score: the smallest per-sample MPJPE and the share
+  of samples within a distance threshold of the truth (does *some* sample come close?).
+  :func:`interval_coverage` (from :mod:`hmdlib.evaluation.interval_coverage`, re-exported here) is the
+  calibration check: how often the samples' central 90 % per-coordinate intervals
+  ``[x_(k), x_(S + 1 - k)]`` hold the true coordinates, which for a calibrated sampler is
+  :func:`expected_interval_coverage` ``= (S + 1 - 2k) / (S + 1)`` (19/21 = 90.5 % at S = 20).
 """
 
 from __future__ import annotations
@@ -29,6 +35,13 @@ from dataclasses import dataclass
 
 import torch
 
+from hmdlib.evaluation.body_parts import BODY_PARTS
+from hmdlib.evaluation.interval_coverage import (
+    IntervalCoverage,
+    expected_interval_coverage,
+    interval_coverage,
+    sample_interval,
+)
 from hmdlib.geometry import se3, so3
 from hmdlib.inference.errors import InferenceInputError
 from hmdlib.skeleton import HEAD_AND_HANDS, LEGS, UPPER_BODY
@@ -49,13 +62,17 @@ __all__ = [
     "head_hands_fit",
     "coverage",
     "Coverage",
+    "interval_coverage",
+    "IntervalCoverage",
+    "expected_interval_coverage",
+    "sample_interval",
     "spread_and_error",
     "BODY_PARTS",
 ]
 
-BODY_PARTS = {"legs": LEGS, "upper_body": UPPER_BODY, "head_and_hands": HEAD_AND_HANDS}
-"""The joint groups :func:`spread_and_error` reports: the legs (least determined by a headset), the upper
-body, and the three observed joints (which a good sampler keeps where they were observed)."""
+# BODY_PARTS (hmdlib.evaluation.body_parts): the joint groups spread_and_error and interval_coverage report,
+# the legs (least determined by a headset), the upper body, and the three observed joints (which a good
+# sampler keeps where they were observed).
 
 
 def joint_positions(poses: Tensor) -> Tensor:
@@ -277,8 +294,10 @@ class Coverage:
 def coverage(
     samples: Tensor, truth: Tensor, threshold: float = 0.05, joints: Sequence[int] | None = None
 ) -> Coverage:
-    """How well a sample set covers the true pose: min-over-samples MPJPE and the share within ``threshold``.
+    """How close the best samples come to the true pose: min-over-samples MPJPE and the share within ``threshold``.
 
+    A best-of-S score, not a calibration check: a set that is far too wide still has a close sample. For
+    how often the samples' intervals hold the truth, see :func:`interval_coverage`.
     samples: (..., S, J, 4, 4 | 3); truth: (..., J, 4, 4 | 3); joints: subset (e.g. ``LEGS``), default all.
     """
     p, t = joint_positions(samples), joint_positions(truth)
