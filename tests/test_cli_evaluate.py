@@ -276,6 +276,7 @@ def test_cli_a_window_subset_is_stated(folders, tmp_path, fake_generator, capsys
         (["--test-data", "synthetic"], "no whole-dataset form"),
         (["--samples", "3"], "needs --checkpoint and --mode sample"),
         (["--every", "0"], "--every: must be a positive integer"),
+        (["--interval-level", "90"], "--interval-level: must be strictly between 0 and 1"),
     ],
 )
 def test_cli_bad_combinations_are_named(extra, message, capsys):
@@ -321,6 +322,13 @@ def test_cli_a_checkpoint_draws_samples_on_a_subset_of_whole_datasets(folders, t
         "(2 windows x 64 frames x 3 samples)" in printed
         and "scored on 2 of them (2 evenly spaced windows)" in printed
     )
+    # beside each accuracy table: smoothness per body part, and the samples' interval coverage
+    assert printed.count("smoothness: pred vs true") == 2 and printed.count("interval coverage") == 2
+    assert "central 90 % intervals of 3 samples" in printed and "holds 50.0 %" in printed  # (3 + 1 - 2) / 4
+    for r in results:
+        m = r["metrics"]
+        assert 0 <= m["legs_interval_coverage_pct"] <= 100 and m["interval_expected_coverage_pct"] == 50.0
+        assert m["legs_acceleration_ratio"] > 0 and m["head_and_hands_gt_jitter_km_s3"] > 0
     code, _, err = _run(
         ["evaluate", "--checkpoint", str(checkpoint), "--data", "x", "--test-data", "y"], capsys
     )

@@ -20,8 +20,11 @@ file that --baseline-file loads). --every K / --sample-windows N score a subset 
 --samples S > 1, whose memory grows with S x windows), stated in the output.
 
 Prints a table of the paper's metrics (Eqs. 8-12, full body and legs) and the field's (MPJPE, MPJRE, ...)
-per set, and writes them, with per-joint errors, to a JSON file (atomically; default
-runs/evaluation/<label>.json).
+per set, then the smoothness of the prediction against the truth's per body part (mean |acceleration|
+and |jerk|, their ratio), and with --samples S >= 2 how often the samples' central --interval-level
+(default 90 %) per-coordinate intervals hold the true joints, per body part, beside what a calibrated
+sampler with S samples scores; and writes them, with per-joint errors, to a JSON file (atomically;
+default runs/evaluation/<label>.json).
 """
 
 from __future__ import annotations
@@ -94,6 +97,14 @@ def add_parser(subparsers) -> None:
         help="score at most N evenly spaced windows of each set (default: all)",
     )
     p.add_argument(
+        "--interval-level",
+        type=float,
+        default=0.9,
+        metavar="LEVEL",
+        help="--samples S >= 2: level of the samples' central per-coordinate intervals whose coverage of "
+        "the true joints is reported (default 0.9)",
+    )
+    p.add_argument(
         "--seed", type=int, default=0, help="seed of the sampling (mode=sample) or of the baseline"
     )
     p.add_argument("--history", type=int, default=1, help="baselines knn/mlp: frames of history (1 or 16)")
@@ -150,6 +161,10 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise ConfigError(f"--samples: must be a positive integer, got {args.samples}")
     if args.samples > 1 and (args.mode != "sample" or args.checkpoint is None):
         raise ConfigError("--samples: more than one pose per frame needs --checkpoint and --mode sample")
+    if not 0.0 < args.interval_level < 1.0:
+        raise ConfigError(
+            f"--interval-level: must be strictly between 0 and 1 (e.g. 0.9), got {args.interval_level}"
+        )
     for option, value in (("--every", args.every), ("--sample-windows", args.sample_windows)):
         if value is not None and value < 1:
             raise ConfigError(f"{option}: must be a positive integer, got {value}")
@@ -260,6 +275,7 @@ def run(args: argparse.Namespace) -> int:
         windows=args.every,
         max_windows=args.sample_windows,
         start_frame=args.start_frame,
+        interval_level=args.interval_level,
     )
     for result in results:
         s = result.evaluation_set

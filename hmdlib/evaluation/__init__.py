@@ -40,6 +40,7 @@ from hmdlib.evaluation.scoring import (
     EvaluationResult,
     evaluate_method,
     format_results_table,
+    interval_metrics,
     predict_windows,
 )
 from hmdlib.evaluation.smoothness import derivative_magnitudes, smoothness, smoothness_by_body_part
@@ -69,6 +70,7 @@ __all__ = [
     "evaluate_method",
     "format_results_table",
     "predict_windows",
+    "interval_metrics",
     "BODY_PARTS",
     "PARTS_AND_ALL",
     "mean_by_body_part",

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from hmdlib.evaluation.body_parts import PARTS_AND_ALL
 from hmdlib.geometry import se3, so3
 from hmdlib.skeleton import (
     HANDS,
@@ -248,18 +249,68 @@ TABLE_ROWS: tuple[tuple[str, ...], ...] = (
 )
 
 
+SMOOTHNESS_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("acceleration_cm_s2", "acc cm/s2"),
+    ("gt_acceleration_cm_s2", "true acc"),
+    ("acceleration_ratio", "ratio"),
+    ("jitter_km_s3", "jerk km/s3"),
+    ("gt_jitter_km_s3", "true jerk"),
+    ("jitter_ratio", "ratio"),
+)
+"""The per-part smoothness table (:func:`hmdlib.evaluation.smoothness.smoothness`'s keys)."""
+
+INTERVAL_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("interval_coverage_pct", "coverage %"),
+    ("interval_width_cm", "width cm"),
+)
+"""The per-part interval-coverage table (:func:`hmdlib.evaluation.scoring.interval_metrics`'s keys)."""
+
+
+def _part_rows(metrics: dict[str, float], columns, header: str) -> tuple[list[str], set[str]]:
+    """A table with a row per body part, for the keys ``{part_}{column}`` present; and the keys shown."""
+    lines = [f"{header:<26}" + "".join(f"{label:>12}" for _, label in columns)]
+    shown: set[str] = set()
+    for part in PARTS_AND_ALL:
+        prefix = "" if part == "all" else f"{part}_"
+        keys = [f"{prefix}{key}" for key, _ in columns]
+        lines.append(f"{part:<26}" + "".join(f"{metrics.get(k, float('nan')):>12.3f}" for k in keys))
+        shown.update(keys)
+    return lines, shown
+
+
 def format_metrics_table(metrics: dict[str, float], title: str | None = None) -> str:
-    """A plain-text table of a metrics dict: the paper's metrics (full body | legs), then the field's."""
+    """A plain-text table of a metrics dict: the paper's metrics (full body | legs), then the field's, then,
+    where the dict has them (:func:`hmdlib.evaluation.evaluate_method`), smoothness per body part
+    (prediction vs truth) and the samples' interval coverage per body part."""
     lines = [title] if title else []
     lines.append(f"{'paper (Eqs. 8-12)':<26}{'full body':>12}{'legs':>12}")
     for full, legs in TABLE_ROWS:
         if full in metrics:
             lines.append(f"{full:<26}{metrics[full]:>12.3f}{metrics.get(legs, float('nan')):>12.3f}")
     paired = {k for row in TABLE_ROWS for k in row} | {"num_windows", "num_frames", "num_samples"}
+    sections: list[str] = []
+    if "upper_body_acceleration_cm_s2" in metrics:
+        rows, shown = _part_rows(metrics, SMOOTHNESS_COLUMNS, "smoothness: pred vs true")
+        sections += rows
+        paired |= shown - set(METRIC_DESCRIPTIONS)
+    if "interval_coverage_pct" in metrics:
+        level, expected = (
+            metrics.get("interval_level_pct", float("nan")),
+            metrics["interval_expected_coverage_pct"],
+        )
+        samples = int(metrics.get("num_samples", 0))
+        sections.append(
+            f"central {level:.0f} % intervals of {samples} samples per coordinate "
+            f"(a calibrated sampler holds {expected:.1f} % of the true coordinates)"
+        )
+        rows, shown = _part_rows(metrics, INTERVAL_COLUMNS, "interval coverage")
+        sections += rows
+        paired |= shown | {"interval_level_pct", "interval_expected_coverage_pct"}
     rest = [k for k in metrics if k not in paired]
     if rest:
         lines.append(f"{'field metrics':<26}{'value':>12}")
         lines.extend(f"{k:<26}{metrics[k]:>12.3f}" for k in rest)
+    lines += sections
     if "num_windows" in metrics:
         counts = f"{int(metrics['num_windows'])} windows x {int(metrics.get('num_frames', 0))} frames"
         if metrics.get("num_samples", 1) > 1:

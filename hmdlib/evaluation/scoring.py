@@ -13,6 +13,15 @@ mean over samples, windows, frames and joints), and two more describe their spre
 ``pbar = 1/S sum_s p_s``: ``sample_spread_cm`` = mean over windows, frames, joints of ``1/S sum_s |p_s - pbar|``,
 ``legs_sample_spread_cm`` the same over the legs. S samples of N windows hold ``S N 64 22 16`` numbers
 (20 samples of 1,600 windows: 2.9 GB in float32, more while scored in float64): take a subset of the windows.
+
+Beside the accuracy, every result has the smoothness of the prediction and of the truth per body part
+(:func:`hmdlib.evaluation.smoothness.smoothness`: ``{part_}acceleration_cm_s2``, ``{part_}gt_...``,
+``{part_}acceleration_ratio``, the same for ``jitter_km_s3``), and with ``S >= 2`` samples the interval
+coverage of the samples (:func:`hmdlib.evaluation.interval_coverage.interval_coverage`, level
+``interval_level``): ``{part_}interval_coverage_pct``, ``{part_}interval_width_cm`` (mean width of the
+per-coordinate intervals), ``interval_level_pct`` and ``interval_expected_coverage_pct`` (what a calibrated
+sampler with these S samples scores). ``part_`` is ``""`` for all joints, ``legs_``, ``upper_body_``,
+``head_and_hands_``.
 """
 
 from __future__ import annotations
@@ -26,13 +35,22 @@ import torch
 from hmdlib.errors import ConfigError, MotionDataError
 from hmdlib.evaluation.baselines import Baseline
 from hmdlib.evaluation.evaluation_sets import EvaluationSet, select_windows
+from hmdlib.evaluation.interval_coverage import interval_coverage
 from hmdlib.evaluation.metrics import evaluate_poses, per_joint_errors
+from hmdlib.evaluation.smoothness import smoothness
 from hmdlib.geometry import se3
 from hmdlib.skeleton import LEGS
 
 Tensor = torch.Tensor
 
-__all__ = ["EvaluationResult", "predict_windows", "evaluate_method", "format_results_table", "RESULT_COLUMNS"]
+__all__ = [
+    "EvaluationResult",
+    "predict_windows",
+    "evaluate_method",
+    "interval_metrics",
+    "format_results_table",
+    "RESULT_COLUMNS",
+]
 
 
 @dataclass
@@ -105,6 +123,27 @@ def _spread_cm(samples: Tensor, joints=None) -> float:
     return 100.0 * float(torch.linalg.vector_norm(p - p.mean(0), dim=-1).mean())
 
 
+def _part_prefix(part: str) -> str:
+    return "" if part == "all" else f"{part}_"
+
+
+def interval_metrics(samples: Tensor, target: Tensor, level: float = 0.9) -> dict[str, float]:
+    """The interval-coverage keys of a result. samples: shape=[S, N, L, 22, 4, 4], S >= 2; target: [N, L, 22, 4, 4].
+
+    Every frame of every window is one example: its S sampled positions against its true positions.
+    """
+    cover = interval_coverage(se3.translation(samples).movedim(0, -3), se3.translation(target), level)
+    out = {
+        "interval_level_pct": 100.0 * cover.level,
+        "interval_expected_coverage_pct": 100.0 * cover.expected,
+    }
+    widths = cover.width_by_body_part()
+    for part, fraction in cover.by_body_part().items():
+        out[f"{_part_prefix(part)}interval_coverage_pct"] = 100.0 * fraction
+        out[f"{_part_prefix(part)}interval_width_cm"] = 100.0 * widths[part]
+    return out
+
+
 def evaluate_method(
     method,
     sets: EvaluationSet | Sequence[EvaluationSet],
@@ -115,6 +154,7 @@ def evaluate_method(
     windows: int | Sequence[int] | Tensor | None = None,
     max_windows: int | None = None,
     start_frame: int = 0,
+    interval_level: float = 0.9,
 ) -> list[EvaluationResult]:
     """Score ``method`` on each set (one :class:`EvaluationResult` per set, in order).
 
@@ -123,10 +163,17 @@ def evaluate_method(
     mode, num_samples, generator: as in :func:`predict_windows` (samples drawn from ``generator`` in order,
         set after set).
     start_frame: frames of each window left out of the metrics (:func:`evaluate_poses`).
-    Raises MotionDataError for an empty set.
+    interval_level: the level of the samples' central intervals (``num_samples >= 2``; default 0.9).
+    Raises MotionDataError for an empty set, ConfigError for an interval_level outside (0, 1).
     """
     if isinstance(sets, EvaluationSet):
         sets = [sets]
+    if isinstance(interval_level, bool) or not (
+        isinstance(interval_level, (int, float)) and 0.0 < interval_level < 1.0
+    ):
+        raise ConfigError(
+            f"interval_level: must be strictly between 0 and 1 (e.g. 0.9), got {interval_level!r}"
+        )
     results = []
     for s in sets:
         if len(s) == 0:
@@ -147,6 +194,8 @@ def evaluate_method(
             frames = predicted[:, :, start_frame:]
             metrics["sample_spread_cm"] = _spread_cm(frames)
             metrics["legs_sample_spread_cm"] = _spread_cm(frames, LEGS)
+            metrics.update(interval_metrics(frames, target[:, start_frame:], interval_level))
+        metrics.update(smoothness(predicted, target, fps, start_frame))
         per_joint = per_joint_errors(predicted, expanded, fps, start_frame)
         results.append(EvaluationResult(s, metrics, per_joint))
     return results
@@ -158,6 +207,7 @@ RESULT_COLUMNS: tuple[tuple[str, str], ...] = (
     ("velocity_error_cm_s", "vel err cm/s"),
     ("acceleration_cm_s2", "acc cm/s2"),
     ("gt_acceleration_cm_s2", "true acc cm/s2"),
+    ("legs_acceleration_ratio", "legs acc/true"),
     ("mpjre_deg", "MPJRE deg"),
     ("jitter_km_s3", "jitter km/s3"),
 )
@@ -168,6 +218,12 @@ def format_results_table(results: Sequence[EvaluationResult], title: str | None 
     columns = list(RESULT_COLUMNS)
     if any("legs_sample_spread_cm" in r.metrics for r in results):
         columns.append(("legs_sample_spread_cm", "legs spread cm"))
+    if any("interval_coverage_pct" in r.metrics for r in results):
+        columns += [
+            ("legs_interval_coverage_pct", "legs cover %"),
+            ("interval_coverage_pct", "cover %"),
+            ("interval_expected_coverage_pct", "calibrated %"),
+        ]
     width = max([len("set")] + [len(r.name) for r in results]) + 2
     lines = [title] if title else []
     header = f"{'set':<{width}}{'windows':>12}" + "".join(f"{label:>16}" for _, label in columns)
