@@ -12,6 +12,9 @@ name                    shape (float32)      meaning
 ``history``             [T, 3, 4, 4]         sequence models only (input): the previous step's window,
                                              oldest first; **all zeros starts a stream** (the first frame
                                              then fills the window, the padding of :func:`predict`)
+``valid``               [3]                  models with ``input_mask`` only (input): 1 for a tracked joint,
+                                             0 for a lost one (its pose is then not read; it enters the
+                                             history as an all-zero pose); the head must be tracked
 ``body``                [22, 4, 4]           the SMPL-22 global poses of the posterior mean (output)
 ``next_history``        [T, 3, 4, 4]         sequence models only (output): feed it back as ``history``
 ======================  ===================  ==================================================================
@@ -54,7 +57,15 @@ import torch
 from hmdlib.atomic_write import atomic_write_bytes
 from hmdlib.errors import ConfigError
 from hmdlib.geometry import se3
-from hmdlib.models.streaming import _check_frame, _PackedCore, _PackedSequenceEncoder
+from hmdlib.models.streaming import (
+    _check_frame,
+    _check_valid,
+    _HandHold,
+    _lost_joints_filled,
+    _PackedCore,
+    _PackedSequenceEncoder,
+    _window_blocks,
+)
 from hmdlib.models.vae import HmdVAE
 
 Tensor = torch.Tensor
@@ -129,8 +140,14 @@ class _OnnxStep(torch.nn.Module):
         self.register_buffer("one", torch.ones(1), persistent=False)
         self.canonicalize = canonicalize
         self.sequence = model.is_sequence_model
+        self.masked = model.input_mask
 
-    def forward(self, head_and_hands: Tensor, history: Tensor | None = None):
+    def forward(self, head_and_hands: Tensor, *state: Tensor):
+        # state: (valid,) for a masked model, then (history,) for a sequence model
+        if self.masked:
+            valid, state = state[0], state[1:]
+            head_and_hands = torch.where(valid[:, None, None] > 0.5, head_and_hands, torch.zeros(()))
+        history = state[0] if self.sequence else None
         frame = head_and_hands[None]
         if self.sequence:
             # all zeros (a pose's [3, 3] entry is 1): a new stream, the frame fills the window
@@ -139,12 +156,10 @@ class _OnnxStep(torch.nn.Module):
             window = torch.cat([history[1:], frame])
         else:
             window = frame
+        C = None
         if self.canonicalize:
             C, C_inv = _canonical_frame_graph(head_and_hands[0], self.frame_matrix, self.one)
-            blocks = C[:3] @ window  # [T, 3, 3, 4]
-        else:
-            blocks = window[..., :3, :]
-        body = self.core(blocks.reshape(window.shape[0], 36))
+        body = self.core(_window_blocks(window, C, self.masked))
         if self.canonicalize:
             body = C_inv @ body
         return (body, window) if self.sequence else body
@@ -208,8 +223,9 @@ def export_streaming_onnx(
             step = _OnnxStep(cpu_model.eval(), canonicalize == "headset").eval()
         T = model.encoder.history if model.is_sequence_model else 0
         frame = torch.eye(4).expand(3, 4, 4).contiguous()
-        args = (frame, torch.zeros(T, 3, 4, 4)) if T else (frame,)
-        inputs = ["head_and_hands", "history"] if T else ["head_and_hands"]
+        masked = model.input_mask
+        args = (frame,) + ((torch.ones(3),) if masked else ()) + ((torch.zeros(T, 3, 4, 4),) if T else ())
+        inputs = ["head_and_hands"] + (["valid"] if masked else []) + (["history"] if T else [])
         outputs = ["body", "next_history"] if T else ["body"]
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
@@ -228,7 +244,13 @@ def export_streaming_onnx(
                 graph = onnx.load_from_string(buffer.getvalue())
     finally:
         model.train(was_training)
-    meta = {"setting": model.setting, "history": T, "canonicalize": canonicalize, "opset": opset}
+    meta = {
+        "setting": model.setting,
+        "history": T,
+        "canonicalize": canonicalize,
+        "opset": opset,
+        "input_mask": masked,
+    }
     entry = graph.metadata_props.add()
     entry.key, entry.value = _META_KEY, json.dumps(meta)
     frame = "world coordinates" if canonicalize else "the model's frame"
@@ -283,8 +305,10 @@ class OnnxStreamingPredictor:
             )
         meta = json.loads(meta)
         self.setting, self.T, self.canonicalize = meta["setting"], meta["history"], meta["canonicalize"]
+        self.input_mask = bool(meta.get("input_mask", False))  # graphs written before the mask have none
         self._expects = torch.empty(0, dtype=torch.float32)
         self._history = None
+        self._hold = None if self.input_mask else _HandHold()
         self.reset()
 
     def reset(self) -> None:
@@ -293,17 +317,26 @@ class OnnxStreamingPredictor:
             import numpy as np
 
             self._history = np.zeros((self.T, 3, 4, 4), dtype=np.float32)
+        if self._hold is not None:
+            self._hold.clear()
 
-    def step(self, head_and_hands: Tensor) -> Tensor:
-        """The body for the newest frame: as :meth:`StreamingPredictor.step` (same inputs, same errors)."""
-        _check_frame(head_and_hands, self._expects, self.canonicalize is not None)
-        poses = head_and_hands
-        if poses.shape != (3, 4, 4):
-            poses = se3.from_features(poses.reshape(3, 12))
+    def step(self, head_and_hands: Tensor, valid=None) -> Tensor:
+        """The body for the newest frame: as :meth:`StreamingPredictor.step` (same inputs, same errors;
+        ``valid`` too: the graph's ``valid`` input for a masked model, lost hands held for another)."""
+        flags = _check_valid(valid)
+        _, flags = _check_frame(head_and_hands, self._expects, self.canonicalize is not None, flags)
+        x = _lost_joints_filled(head_and_hands, flags, self._hold)
+        poses = x if x.shape == (3, 4, 4) else se3.from_features(x.reshape(3, 12))
         feed = {"head_and_hands": poses.detach().contiguous().numpy()}
+        if self.input_mask:
+            import numpy as np
+
+            feed["valid"] = np.asarray(flags if flags is not None else [True] * 3, dtype=np.float32)
         if self.T:
             feed["history"] = self._history
             body, self._history = self.session.run(None, feed)  # only a successful run updates the state
         else:
             (body,) = self.session.run(None, feed)
+        if self._hold is not None:
+            self._hold.commit(x)
         return torch.from_numpy(body)

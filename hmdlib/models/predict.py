@@ -6,6 +6,12 @@ For a window of L frames (L = 64 for the test split), frame t is generated from
 * sequence models (2, 4): head and hands over frames t-15..t. The first 15 frames of a window have no
   full history inside it; they are padded by repeating the window's first frame (as if the user had
   stood still before it), which is also what :class:`hmdlib.models.StreamingPredictor` does when a stream starts.
+
+Lost trackers: :func:`predict` and :func:`predict_frames` take a ``validity`` mask [.., L, 3] (head, left
+wrist, right wrist per frame). A model with ``input_mask`` reads it (:mod:`hmdlib.models.input_mask`); a
+model without one gets the untracked hands held at their last tracked pose in the window
+(:func:`~hmdlib.models.input_mask.hold_last_valid_poses`), the policy of ``hmd stream`` for such models. The
+head must be tracked in every frame (each frame's canonical frame is its head's).
 """
 
 from __future__ import annotations
@@ -16,12 +22,20 @@ from torch.distributions import Normal
 from hmdlib.data.preprocess import canonical_transforms
 from hmdlib.geometry import se3
 from hmdlib.models.encoders import gaussian_from_output
+from hmdlib.models.input_mask import VALIDITY_DIM, hold_last_valid_poses
 from hmdlib.models.vae import HmdVAE
 from hmdlib.skeleton import HEAD_AND_HANDS
 
 Tensor = torch.Tensor
 
-__all__ = ["frame_features", "frame_canonical_inputs", "encode_every_frame", "predict", "predict_frames"]
+__all__ = [
+    "frame_features",
+    "frame_canonical_inputs",
+    "encode_every_frame",
+    "predict",
+    "predict_frames",
+    "held_batch",
+]
 
 
 def frame_features(model: HmdVAE, batch) -> Tensor:
@@ -49,7 +63,7 @@ def encode_every_frame(model: HmdVAE, features: Tensor):
 
 
 def frame_canonical_inputs(
-    model: HmdVAE, batch, frame: str, keep_height: bool = True
+    model: HmdVAE, batch, frame: str, keep_height: bool = True, validity: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
     """Encoder inputs of every frame t expressed in the canonical frame *of t*, as in training.
 
@@ -58,8 +72,9 @@ def frame_canonical_inputs(
     ``C_t = canonical_transforms(pose_t)`` (relative to the window's frame) is applied to frame t (per-frame
     models) or to its history t-T+1..t (sequence models, first frame repeated before the window's start).
 
-    batch: a ``WindowBatch`` with global_poses [B, L, 22, 4, 4]
-    -> (features [B, L, F] or [B, L, T, 36], C [B, L, 4, 4])
+    batch: a ``WindowBatch`` with global_poses [B, L, 22, 4, 4]; validity: [B, L, 3] bool or None (all
+    tracked), read by a model with ``input_mask`` (39 numbers per frame instead of 36)
+    -> (features [B, L, F] or [B, L, T, F], C [B, L, 4, 4])
     """
     poses = batch.global_poses
     C = canonical_transforms(poses, frame, keep_height)  # [B, L, 4, 4]
@@ -67,14 +82,53 @@ def frame_canonical_inputs(
         return se3.to_features(C[:, :, None] @ poses).flatten(-2), C
     hh = poses[:, :, list(HEAD_AND_HANDS)]  # [B, L, 3, 4, 4]
     if not model.is_sequence_model:
-        return se3.to_features(C[:, :, None] @ hh).flatten(-2), C
+        return model.head_and_hands_inputs(se3.to_features(C[:, :, None] @ hh), validity), C
     T = model.encoder.history
     L = poses.shape[1]
     idx = (
         torch.arange(L, device=poses.device)[:, None] + torch.arange(-T + 1, 1, device=poses.device)
     ).clamp(min=0)
     history = C[:, :, None, None] @ hh[:, idx]  # [B, L, T, 3, 4, 4]
-    return se3.to_features(history).flatten(-2), C
+    valid = None if validity is None else validity[:, idx]
+    return model.head_and_hands_inputs(se3.to_features(history), valid), C
+
+
+def held_batch(batch, validity: Tensor):
+    """``batch`` with its untracked head and hands poses held at their last tracked pose in the window
+    (:func:`~hmdlib.models.input_mask.hold_last_valid_poses`). validity: [B, L, 3] bool -> a WindowBatch."""
+    import dataclasses
+
+    joints = list(HEAD_AND_HANDS)
+    poses = batch.global_poses.clone()
+    poses[:, :, joints] = hold_last_valid_poses(poses[:, :, joints], validity)
+    return dataclasses.replace(batch, global_poses=poses)
+
+
+def _check_validity(validity, shape: tuple[int, int], what: str) -> Tensor | None:
+    """validity for ``shape`` = (rows, L) windows -> bool tensor [rows, L, 3], or None; ValueError naming it."""
+    if validity is None:
+        return None
+    if not isinstance(validity, Tensor) or validity.dtype != torch.bool:
+        kind = f"dtype {validity.dtype}" if isinstance(validity, Tensor) else type(validity).__name__
+        raise ValueError(f"{what}: validity must be a bool tensor [{shape[0]}, {shape[1]}, 3], got {kind}")
+    if tuple(validity.shape) != (*shape, VALIDITY_DIM):
+        raise ValueError(
+            f"{what}: validity must have shape {[*shape, VALIDITY_DIM]} (windows, frames, head/left/right), "
+            f"got {list(validity.shape)}"
+        )
+    if not bool(validity[..., 0].all()):
+        raise ValueError(f"{what}: validity marks the head untracked; every frame needs the head")
+    return validity
+
+
+def _inputs(model, batch, windows, validity):
+    """Encoder inputs (features, C) of a batch under ``validity`` (None: all tracked): the mask for a
+    masked model, the held poses for another."""
+    if validity is not None and not model.input_mask:
+        batch, validity = held_batch(batch, validity.to(batch.global_poses.device)), None
+    if validity is not None:
+        validity = validity.to(batch.global_poses.device)
+    return frame_canonical_inputs(model, batch, windows.frame, windows.keep_height, validity)
 
 
 @torch.no_grad()
@@ -86,6 +140,7 @@ def predict(
     generator: torch.Generator | None = None,
     batch_size: int = 64,
     canonicalize: str = "frame",
+    validity: Tensor | None = None,
 ) -> Tensor:
     """Generated global poses for every frame of every window, in each window's canonical frame.
 
@@ -96,6 +151,8 @@ def predict(
     ``frame`` option, see :func:`frame_canonical_inputs`) and maps the generated pose back, which is how
     the models were trained; ``"window"`` feeds every frame in the window's frame, as is (frames far from
     the window's last are then outside the training distribution).
+    validity: [N, L, 3] bool, which of head, left and right wrist are tracked in each frame (module
+    docstring; ``canonicalize="frame"`` only); None: all of them.
     Returns [N, L, 22, 4, 4] on the CPU; with ``mode="sample"`` and ``num_samples = S > 1``,
     [S, N, L, 22, 4, 4].
     """
@@ -105,14 +162,20 @@ def predict(
         raise ValueError(f"predict: num_samples must be >= 1, got {num_samples}")
     if canonicalize not in ("frame", "window"):
         raise ValueError(f"predict: canonicalize must be 'frame' or 'window', got {canonicalize!r}")
+    validity = _check_validity(validity, (len(windows), windows.length), "predict")
+    if validity is not None and canonicalize != "frame":
+        raise ValueError("predict: validity needs canonicalize='frame'")
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
     out = []
+    begin = 0
     for batch in windows.iterate(batch_size, shuffle=False):
         batch = batch.to(device)
+        rows = None if validity is None else validity[begin : begin + len(batch)]
+        begin += len(batch)
         if canonicalize == "frame":
-            features, C = frame_canonical_inputs(model, batch, windows.frame, windows.keep_height)
+            features, C = _inputs(model, batch, windows, rows)
             B, L = features.shape[:2]
             q = model.encode_features(features.flatten(0, 1) if model.is_sequence_model else features)
             if model.is_sequence_model:
@@ -146,6 +209,7 @@ def predict_frames(
     num_samples: int = 0,
     generator: torch.Generator | None = None,
     batch_size: int = 256,
+    validity: Tensor | None = None,
 ) -> tuple[Tensor, Normal]:
     """Generated poses at chosen frames, each in the canonical frame *of its own frame t*.
 
@@ -153,12 +217,16 @@ def predict_frames(
     with ``canonicalize="frame"`` (frame t, or its history t-15..t, in the canonical frame of t), so the
     output sits where the truth ``C_t @ pose_t`` does (``C_t`` = ``canonical_transforms(pose_t)``).
     num_samples: 0 decodes the posterior mean, ``S >= 1`` draws ``z ~ q`` from ``generator``.
+    validity: [M, L, 3] bool, the tracked joints of each row's window (module docstring); None: all.
     Returns ``(poses, q)``: poses [M, 22, 4, 4] (mean) or [S, M, 22, 4, 4]; q: Normal of batch shape [M, d].
     """
     w = torch.as_tensor(window_index, dtype=torch.long).reshape(-1)
     f = torch.as_tensor(frame_index, dtype=torch.long).reshape(-1)
     if w.shape != f.shape:
-        raise ValueError(f"predict_frames: window_index {tuple(w.shape)} and frame_index {tuple(f.shape)} differ")
+        raise ValueError(
+            f"predict_frames: window_index {tuple(w.shape)} and frame_index {tuple(f.shape)} differ"
+        )
+    validity = _check_validity(validity, (len(w), windows.length), "predict_frames")
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
@@ -166,7 +234,7 @@ def predict_frames(
     for begin in range(0, len(w), batch_size):
         rows = slice(begin, begin + batch_size)
         batch = windows.batch(w[rows]).to(device)
-        features, _ = frame_canonical_inputs(model, batch, windows.frame, windows.keep_height)
+        features, _ = _inputs(model, batch, windows, None if validity is None else validity[rows])
         q = model.encode_features(features[torch.arange(len(features)), f[rows].to(device)])
         locs.append(q.loc)
         scales.append(q.scale)

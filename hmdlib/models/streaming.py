@@ -16,6 +16,13 @@ naming the argument, the joint and the defect, and the history is exactly as bef
 goes on with the next frame as if the invalid one had never arrived (the model then sees one frame of time
 missing; after a longer gap in tracking call :meth:`StreamingPredictor.reset`). Should the model itself
 raise, the step's provisional push is undone too, so a failed step never advances the history.
+
+Lost trackers: ``step(poses, valid)`` takes which of head, left and right wrist are tracked
+(:func:`_check_valid`). A joint flagged untracked, or flagged tracked with NaN/inf values or a position of
+exactly (0, 0, 0) (what some runtimes report for a lost controller), counts as lost and its values are
+not read. A model with ``input_mask`` gets the lost hands as the mask (:mod:`hmdlib.models.input_mask`;
+stored as all-zero poses in the history, whose ``[3, 3]`` entry is the flag); a model without one gets each
+lost hand held at its last tracked pose (:class:`_HandHold`). The head is needed in every frame.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ import torch.nn.functional as F
 from hmdlib.data.preprocess import canonical_transform_from_reference
 from hmdlib.errors import ConfigError, StreamingInputError
 from hmdlib.geometry import se3
+from hmdlib.models.input_mask import VALIDITY_DIM
 from hmdlib.models.vae import HmdVAE
 from hmdlib.skeleton import NUM_JOINTS
 
@@ -84,6 +92,7 @@ class StreamingPredictor:
     module docstring states the checks and the tolerances): poses must be a tensor on the model's device and
     of its dtype (the live weights' for the eager path, the snapshot's for ``jit=True``), finite, with
     positions within :data:`POSITION_LIMIT` and rotations within :data:`ROTATION_TOLERANCE` of orthonormal.
+    Only tracked joints are checked when ``valid`` is given (module docstring, "Lost trackers").
     """
 
     def __init__(self, model: HmdVAE, jit: bool = False, canonicalize: str | None = None):
@@ -98,7 +107,8 @@ class StreamingPredictor:
         self.jit = jit
         first = next(model.parameters())
         if jit:  # one trace: pose window -> (canonicalisation) -> features -> embedding -> packed core
-            self._core = _trace(_PoseWindowCore(_PackedCore(model), canonicalize == "headset"), model)
+            core = _PoseWindowCore(_PackedCore(model), canonicalize == "headset", model.input_mask)
+            self._core = _trace(core, model)
             self._frames = _FramePair(first.dtype, first.device)
             self._expects: Tensor | torch.nn.Parameter = first.detach().new_empty(0)  # the snapshot's
         else:
@@ -106,34 +116,45 @@ class StreamingPredictor:
             self._expects = first  # the live weights: their dtype and device follow model.to(...)
         # the last T frames: per-frame embeddings [2T, E] (eager, model frame) or poses [2T, 3, 4, 4]
         self._history = _History(model.encoder.history) if model.is_sequence_model else None
+        self._hold = None if model.input_mask else _HandHold()
 
     def reset(self) -> None:
         """Forget the history: the next step starts a new stream (its frame fills the whole window)."""
         if self._history is not None:
             self._history.clear()
+        if self._hold is not None:
+            self._hold.clear()
 
     @torch.inference_mode()
-    def step(self, head_and_hands: Tensor) -> Tensor:
+    def step(self, head_and_hands: Tensor, valid=None) -> Tensor:
         """The body for the newest frame, from the posterior mean given the last T frames.
 
         head_and_hands: [3, 4, 4] poses (head, left wrist, right wrist), or their features [3, 12] / [36]
             (``[t, R row-major]`` per joint; model frame only); on the model's device, of its dtype.
+        valid: None (all tracked) or which joints are tracked: a bool tensor [3] or 3 bools (head, left,
+            right); a lost joint's values are not read (module docstring, "Lost trackers"). A model with
+            ``input_mask`` reads the mask; another holds a lost hand at its last tracked pose.
         -> [22, 4, 4] global poses (in world coordinates with ``canonicalize="headset"``)
-        Raises :class:`~hmdlib.errors.StreamingInputError` for an invalid frame, before any state changes.
+        Raises :class:`~hmdlib.errors.StreamingInputError` for an invalid frame or ``valid`` (a lost head,
+        a hand lost before it was ever tracked by a model without the mask), before any state changes.
         """
-        rows = _check_frame(head_and_hands, self._expects, self.canonicalize is not None)
+        flags = _check_valid(valid)
+        rows, flags = _check_frame(head_and_hands, self._expects, self.canonicalize is not None, flags)
+        x = _lost_joints_filled(head_and_hands, flags, self._hold)
         history = self._history
         try:
-            body = self._step(head_and_hands, rows)
+            body = self._step(x, rows, flags)
         except BaseException:
             if history is not None:
                 history.rollback()
             raise
         if history is not None:
             history.commit()
+        if self._hold is not None:
+            self._hold.commit(x)
         return body
 
-    def _step(self, head_and_hands: Tensor, rows: list) -> Tensor:
+    def _step(self, head_and_hands: Tensor, rows: list, flags: list | None) -> Tensor:
         history = self._history
         if self.jit:
             poses = head_and_hands
@@ -148,21 +169,102 @@ class StreamingPredictor:
         x = head_and_hands
         if x.shape == (3, 4, 4):
             x = se3.to_features(x)
-        x = x.reshape(1, 36)
+        x = self._inputs(x.reshape(1, 3, 12), None if flags is None else x.new_tensor(flags).bool()[None])
         if history is None:
             return self._core(x)
         e = self.model.encoder.embed_frames(x)  # [1, E]
         return self._core(history.push(e[0])[None])
 
+    def _inputs(self, features: Tensor, valid: Tensor | None) -> Tensor:
+        """[N, 3, 12] features -> the encoder's [N, 36] or, masked, [N, 39] input."""
+        return self.model.head_and_hands_inputs(features, valid)
+
     def _step_headset(self, poses: Tensor) -> Tensor:
         C = canonical_transform_from_reference(poses[0])
-        model = self.model
+        masked = self.model.input_mask
         if self._history is None:
-            return se3.inverse(C) @ self._core(se3.to_features(C @ poses).reshape(1, 36))
-        T = model.encoder.history
-        history = C @ self._history.push(poses)  # in the frame of the newest head pose
-        e = model.encoder.embed_frames(se3.to_features(history).reshape(T, 36))  # [T, E]
+            valid = poses[None, :, 3, 3] != 0 if masked else None  # lost joints are all-zero poses
+            return se3.inverse(C) @ self._core(self._inputs(se3.to_features(C @ poses)[None], valid))
+        window = self._history.push(poses)
+        valid = window[..., 3, 3] != 0 if masked else None  # [T, 3]
+        history = C @ window  # in the frame of the newest head pose (lost joints stay all zero)
+        e = self.model.encoder.embed_frames(self._inputs(se3.to_features(history), valid))  # [T, E]
         return se3.inverse(C) @ self._core(e[None])
+
+
+class _HandHold:
+    """The last frame a stream's model saw, for models without a mask: a lost hand is held at its pose
+    there (its last tracked one, as :func:`hmdlib.headset.calibration.hold_last_valid` does for a whole
+    log). Set only by a step that succeeded (:meth:`commit`)."""
+
+    __slots__ = ("last",)
+
+    def __init__(self):
+        self.clear()
+
+    def clear(self) -> None:
+        self.last: Tensor | None = None
+
+    def commit(self, x: Tensor) -> None:
+        self.last = x.clone()  # the caller may reuse its buffer
+
+    def pose(self, j: int) -> Tensor | None:
+        """Joint j's last pose [4, 4], None before the first step."""
+        if self.last is None:
+            return None
+        last = self.last if self.last.shape == (3, 4, 4) else se3.from_features(self.last.reshape(3, 12))
+        return last[j]
+
+
+def _check_valid(valid) -> list | None:
+    """``valid`` of a step -> 3 Python bools, or None (all tracked). Raises StreamingInputError naming it."""
+    if valid is None:
+        return None
+    if isinstance(valid, torch.Tensor):
+        if valid.dtype != torch.bool or tuple(valid.shape) != (VALIDITY_DIM,):
+            raise StreamingInputError(
+                f"step: valid must be a bool tensor [3] (head, left wrist, right wrist tracked), got "
+                f"{str(valid.dtype).removeprefix('torch.')} {list(valid.shape)}"
+            )
+        return valid.tolist()
+    if (
+        isinstance(valid, (list, tuple))
+        and len(valid) == VALIDITY_DIM
+        and all(isinstance(v, bool) for v in valid)
+    ):
+        return list(valid)
+    raise StreamingInputError(
+        f"step: valid must be None, a bool tensor [3] or 3 bools (head, left wrist, right wrist), got {valid!r}"
+    )
+
+
+def _lost_joints_filled(x: Tensor, flags: list | None, hold: _HandHold | None) -> Tensor:
+    """The step's input with its lost joints replaced: all-zero poses (a masked model, ``hold`` None) or
+    the held poses (:class:`_HandHold`) -> x itself when all are tracked, else [3, 4, 4]."""
+    if flags is None or all(flags):
+        return x
+    if not flags[0]:
+        raise StreamingInputError(
+            "step: head_and_hands[0] (head) is not tracked (valid[0] False, NaN/inf, or a position of exactly "
+            "(0, 0, 0)): every frame needs the head, whose pose is the canonical frame; hold it over a short "
+            "loss (hmdlib.headset.calibration.hold_last_valid) or reset() after a long one"
+        )
+    poses = (x if x.shape == (3, 4, 4) else se3.from_features(x.reshape(3, 12))).clone()
+    for j in (1, 2):
+        if flags[j]:
+            continue
+        if hold is None:
+            poses[j] = 0.0
+            continue
+        held = hold.pose(j)
+        if held is None:
+            raise StreamingInputError(
+                f"step: head_and_hands[{j}] ({_INPUT_JOINTS[j]}) is not tracked in the stream's first frame: "
+                "this model takes no validity mask (input_mask = false) and holds a lost hand at its last "
+                "pose, and there is none yet"
+            )
+        poses[j] = held
+    return poses
 
 
 class _History:
@@ -217,12 +319,15 @@ class _History:
         self.buffer[p + self.T] = self._undo
 
 
-def _check_frame(x, expects: Tensor, poses_only: bool) -> list:
-    """Validate one step's input before it touches any state -> its values as nested Python lists.
+def _check_frame(x, expects: Tensor, poses_only: bool, flags: list | None = None) -> tuple[list, list | None]:
+    """Validate one step's input before it touches any state -> (its values as nested Python lists, flags).
 
     ``expects``: a tensor of the model's dtype and device. Raises :class:`StreamingInputError` naming
     ``head_and_hands``, the joint and the defect (module docstring). The fast path is one ``tolist`` and
     pure-Python arithmetic on 48 (or 36) floats: a few microseconds, cheaper than a dozen tiny tensor ops.
+    flags: None (every joint must be valid) or 3 bools from :func:`_check_valid`: joints flagged lost are
+    not checked, and a joint flagged tracked whose values hold NaN/inf or whose position is exactly (0, 0, 0)
+    comes back flagged lost.
     """
     if not isinstance(x, torch.Tensor):
         raise StreamingInputError(
@@ -241,15 +346,26 @@ def _check_frame(x, expects: Tensor, poses_only: bool) -> list:
         raise StreamingInputError(
             f"step: head_and_hands is on {x.device}, the model on {expects.device} (move it with .to(...))"
         )
-    if shape == (3, 4, 4):
-        rows = x.tolist()
-        ok = all(_pose_ok(*pose) for pose in rows)
+    poses = shape == (3, 4, 4)
+    rows = x.tolist() if poses else x.reshape(3, 12).tolist()
+    if flags is not None:
+        flags = [ok and not _untracked(values, poses) for ok, values in zip(flags, rows, strict=True)]
+        checked = [values for ok, values in zip(flags, rows, strict=True) if ok]
     else:
-        rows = x.reshape(3, 12).tolist()
-        ok = all(_features_ok(*f) for f in rows)
+        checked = rows
+    ok = all(_pose_ok(*pose) for pose in checked) if poses else all(_features_ok(*f) for f in checked)
     if not ok:
-        raise StreamingInputError(_value_message(rows, shape == (3, 4, 4)))
-    return rows
+        raise StreamingInputError(_value_message(rows, poses, flags))
+    return rows, flags
+
+
+def _untracked(values: list, poses: bool) -> bool:
+    """A joint's values that a runtime reports for a lost tracker: NaN/inf anywhere, or the position (0, 0, 0)."""
+    flat = [v for row in values for v in row] if poses else values
+    if not all(math.isfinite(v) for v in flat):
+        return True
+    position = (values[0][3], values[1][3], values[2][3]) if poses else values[:3]
+    return tuple(position) == (0.0, 0.0, 0.0)
 
 
 def _rotation_ok(r0, r1, r2, tol: float = ROTATION_TOLERANCE) -> bool:
@@ -302,12 +418,14 @@ def _shape_message(shape: tuple[int, ...], poses_only: bool) -> str:
     return got
 
 
-def _value_message(rows: list, poses: bool) -> str:
+def _value_message(rows: list, poses: bool, flags: list | None = None) -> str:
     """The first defect of each bad joint, e.g. ``head_and_hands[1] (left wrist): NaN or inf ...``."""
     import numpy as np
 
     problems = []
     for j, values in enumerate(rows):
+        if flags is not None and not flags[j]:
+            continue
         a = np.asarray(values, dtype=np.float64)
         if poses:
             R, t, bottom = a[:3, :3], a[:3, 3], a[3]
@@ -361,13 +479,15 @@ def _affine(linear: torch.nn.Linear, rows: int | None = None) -> tuple[Tensor, T
     return w.t().clone(memory_format=torch.contiguous_format), b.clone()  # copies: a snapshot
 
 
-def _pose_block_order() -> Tensor:
+def _pose_block_order(masked: bool = False) -> Tensor:
     """For each entry of the three poses' top 3x4 blocks ([3, 3, 4] row-major), its index in their
     :func:`~hmdlib.geometry.se3.to_features` ([t, R.flatten()] per pose): input rows permuted by it read the
-    pose block directly, with no feature assembly in the trace."""
+    pose block directly, with no feature assembly in the trace. ``masked``: the three flags follow (rows
+    36..38 of a masked model's input, :mod:`hmdlib.models.input_mask`)."""
     r, c = torch.meshgrid(torch.arange(3), torch.arange(4), indexing="ij")
     per_pose = torch.where(c == 3, r, 3 + 3 * r + c).flatten()
-    return torch.cat([per_pose + 12 * j for j in range(3)])
+    flags = torch.arange(36, 36 + VALIDITY_DIM) if masked else torch.arange(0)
+    return torch.cat([per_pose + 12 * j for j in range(3)] + [flags])
 
 
 def _pack_conv(weight: Tensor) -> Tensor:
@@ -434,7 +554,7 @@ class _PackedSequenceEncoder(torch.nn.Module):
     computed.
     """
 
-    def __init__(self, enc, latent_dim: int):
+    def __init__(self, enc, latent_dim: int, masked: bool = False):
         super().__init__()
         T, E, C, d = enc.history, enc.embed_dim, enc.input.out_channels, latent_dim
         self.T, self.C = T, C
@@ -445,7 +565,7 @@ class _PackedSequenceEncoder(torch.nn.Module):
         _buffers(
             self,
             {
-                "w_in": (w_in[:, :E] @ w_embed).t()[_pose_block_order()].contiguous(),  # [36, C]
+                "w_in": (w_in[:, :E] @ w_embed).t()[_pose_block_order(masked)].contiguous(),  # [36|39, C]
                 "b_in": bias.contiguous(),  # [T, C]
                 "zero_row": w_in.new_zeros(1, C),
             }.items(),
@@ -528,7 +648,7 @@ class _PackedCore(torch.nn.Module):
     against the eager one to 1e-5); weights are copied (a snapshot).
 
     Input: the pose blocks of the window [T, 36] (T = 1 for per-frame models; :func:`_pose_block_order`),
-    output: [22, 4, 4].
+    followed by the three flags for a masked model ([T, 39]), output: [22, 4, 4].
     """
 
     def __init__(self, model: HmdVAE):
@@ -536,10 +656,10 @@ class _PackedCore(torch.nn.Module):
         enc, d = model.encoder, model.latent_dim
         with torch.no_grad():
             if model.is_sequence_model:
-                self.encoder = _PackedSequenceEncoder(enc, d)
+                self.encoder = _PackedSequenceEncoder(enc, d, model.input_mask)
             else:
                 self.encoder = _PackedMLP(enc.input, enc.blocks, enc.act, enc.output, out_rows=d)
-                self.encoder.w_in = self.encoder.w_in[_pose_block_order()].contiguous()
+                self.encoder.w_in = self.encoder.w_in[_pose_block_order(model.input_mask)].contiguous()
             self.decoder = _PackedDecoder(model.decoder)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -554,18 +674,23 @@ class _PoseWindowCore(torch.nn.Module):
     Then the top 3x4 blocks of the poses into the packed core, whose input rows are permuted to read them.
     """
 
-    def __init__(self, core: _PackedCore, canonicalize: bool):
+    def __init__(self, core: _PackedCore, canonicalize: bool, masked: bool = False):
         super().__init__()
         self.core = core
         self.canonicalize = canonicalize
+        self.masked = masked
 
     def forward(self, window: Tensor, C: Tensor | None = None, C_inv: Tensor | None = None) -> Tensor:
-        if self.canonicalize:
-            blocks = C[:3] @ window  # [T, 3, 3, 4]: the top rows of C P
-        else:
-            blocks = window[..., :3, :]
-        body = self.core(blocks.reshape(window.shape[0], 36))
+        body = self.core(_window_blocks(window, C if self.canonicalize else None, self.masked))
         return C_inv @ body if self.canonicalize else body
+
+
+def _window_blocks(window: Tensor, C: Tensor | None, masked: bool) -> Tensor:
+    """Poses [T, 3, 4, 4] (lost joints all zero) -> the packed core's input [T, 36], or [T, 39] with the
+    flags (each pose's [3, 3] entry); ``C``: first into the canonical frame (the top rows of C P)."""
+    blocks = C[:3] @ window if C is not None else window[..., :3, :]  # [T, 3, 3, 4]
+    x = blocks.reshape(window.shape[0], 36)
+    return torch.cat([x, window[:, :, 3, 3]], 1) if masked else x
 
 
 def _canonical_frame(head: Tensor) -> list[float]:

@@ -10,6 +10,10 @@ setting   encoder input f(x)                           encoder             decod
 4         as 2                                         SequenceEncoder     model 0's, frozen
 ========  ===========================================  ==================  =================
 
+With ``input_mask`` (settings 1-4, ours) each frame's 36 numbers become 39: the untracked joints' features
+zeroed and the three validity flags appended (:mod:`hmdlib.models.input_mask`); a batch's ``validity``
+[B, L, 3] says which joints are tracked (none given: all are).
+
 The generated pose is always the full body at the (last) frame t. Per-frame models (0, 1, 3) treat frames
 of a training window as examples, every ``frame_step``-th one ending at the last (frames 3, 7, 11, 15 of
 16 for ``frame_step = 4``), so their batch shape is [B, L / frame_step]; sequence models (2, 4) give one
@@ -29,13 +33,22 @@ from hmdlib.errors import ConfigError
 from hmdlib.models.blocks import init_parameters
 from hmdlib.models.decoder import DecodedPose, PoseDecoder
 from hmdlib.models.encoders import PoseEncoder, SequenceEncoder
+from hmdlib.models.input_mask import VALIDITY_DIM, batch_validity, mask_features
 from hmdlib.skeleton import NUM_JOINTS
 
 Tensor = torch.Tensor
 
-__all__ = ["HmdVAE", "build_model", "WindowBatchLike", "HEAD_AND_HANDS_DIM", "BODY_DIM"]
+__all__ = [
+    "HmdVAE",
+    "build_model",
+    "WindowBatchLike",
+    "HEAD_AND_HANDS_DIM",
+    "MASKED_HEAD_AND_HANDS_DIM",
+    "BODY_DIM",
+]
 
 HEAD_AND_HANDS_DIM = 3 * 12
+MASKED_HEAD_AND_HANDS_DIM = HEAD_AND_HANDS_DIM + VALIDITY_DIM
 BODY_DIM = NUM_JOINTS * 12
 
 
@@ -53,16 +66,27 @@ class HmdVAE(nn.Module):
     """Encoder ``q(z | f(x))`` and decoder ``x = G(z)`` for one of the five settings.
 
     setting: 0..4; encoder: :class:`PoseEncoder` or :class:`SequenceEncoder`; decoder: :class:`PoseDecoder`;
-    frame_step: which frames of a window per-frame models train on (see the module docstring).
+    frame_step: which frames of a window per-frame models train on (see the module docstring);
+    input_mask: the encoder reads the validity mask (39 numbers per frame, :mod:`hmdlib.models.input_mask`).
     """
 
-    def __init__(self, setting: int, encoder: nn.Module, decoder: PoseDecoder, frame_step: int = 1):
+    def __init__(
+        self,
+        setting: int,
+        encoder: nn.Module,
+        decoder: PoseDecoder,
+        frame_step: int = 1,
+        input_mask: bool = False,
+    ):
         super().__init__()
         if setting not in range(5):
             raise ValueError(f"setting must be in 0..4, got {setting}")
         if frame_step < 1:
             raise ValueError(f"frame_step must be >= 1, got {frame_step}")
+        if input_mask and setting == 0:
+            raise ValueError("input_mask: setting 0 encodes the full body, which has no validity mask")
         self.frame_step = frame_step
+        self.input_mask = bool(input_mask)
         self.setting = setting
         self.encoder = encoder
         self.decoder = decoder
@@ -87,19 +111,31 @@ class HmdVAE(nn.Module):
         """f(x) of a batch of windows.
 
         Per-frame models: [B, L', 264] (setting 0) or [B, L', 36], L' = ceil(L / frame_step). Sequence
-        models: the last T frames of head and hands, [B, T, 36] (the window must have L >= T).
+        models: the last T frames of head and hands, [B, T, 36] (the window must have L >= T). With
+        ``input_mask``, 39 instead of 36: the batch's ``validity`` applied (all tracked when it has none).
         """
         if self.setting == 0:
             return self._frames(batch.body_features()).flatten(-2)
+        hh = self.head_and_hands_inputs(batch.head_and_hands_features(), batch_validity(batch))
         if not self.is_sequence_model:
-            return self._frames(batch.head_and_hands_features()).flatten(-2)
-        hh = batch.head_and_hands_features().flatten(-2)
-        if self.is_sequence_model:
-            T = self.history
-            if hh.shape[1] < T:
-                raise ValueError(f"sequence model needs windows of >= {T} frames, got {hh.shape[1]}")
-            hh = hh[:, -T:]
-        return hh
+            return self._frames(hh)
+        T = self.history
+        if hh.shape[1] < T:
+            raise ValueError(f"sequence model needs windows of >= {T} frames, got {hh.shape[1]}")
+        return hh[:, -T:]
+
+    def head_and_hands_inputs(self, features: Tensor, valid: Tensor | None = None) -> Tensor:
+        """Per-frame encoder input from head and hands features [..., 3, 12] -> [..., 36], or with
+        ``input_mask`` [..., 39] (``valid`` [..., 3] bool applied; None: all tracked). A model without the
+        mask refuses a ``valid`` with an untracked joint (ValueError): it would read stale values."""
+        if self.input_mask:
+            return mask_features(features, valid)
+        if valid is not None and not bool(valid.all()):
+            raise ValueError(
+                "valid: this model takes no validity mask (input_mask = false) and cannot be given untracked "
+                "joints; hold them at their last pose (hmdlib.headset.calibration.hold_last_valid)"
+            )
+        return features.flatten(-2)
 
     def target_body_features(self, batch: WindowBatchLike) -> Tensor:
         """Model 0's encoder input (264 body features) of the frames :meth:`targets` returns: [B, 264]
@@ -147,6 +183,8 @@ def build_model(config, generator: torch.Generator | None = None, load_decoder: 
     if generator is None:
         generator = torch.Generator().manual_seed(config.seed)
     common = dict(activation=config.activation, normalization=config.normalization)
+    input_mask = bool(getattr(config, "input_mask", False))
+    frame_dim = MASKED_HEAD_AND_HANDS_DIM if input_mask else HEAD_AND_HANDS_DIM
     with torch.random.fork_rng(devices=[]):  # the default init draws from the global RNG: keep it untouched
         decoder = PoseDecoder(
             config.latent_dim,
@@ -157,7 +195,7 @@ def build_model(config, generator: torch.Generator | None = None, load_decoder: 
         )
         if config.is_sequence_model:
             encoder = SequenceEncoder(
-                HEAD_AND_HANDS_DIM,
+                frame_dim,
                 config.latent_dim,
                 config.num_blocks,
                 history=config.history,
@@ -166,13 +204,13 @@ def build_model(config, generator: torch.Generator | None = None, load_decoder: 
             )
         else:
             encoder = PoseEncoder(
-                BODY_DIM if config.setting == 0 else HEAD_AND_HANDS_DIM,
+                BODY_DIM if config.setting == 0 else frame_dim,
                 config.latent_dim,
                 config.num_blocks,
                 config.hidden_dim,
                 **common,
             )
-        model = HmdVAE(config.setting, encoder, decoder, frame_step=config.frame_step)
+        model = HmdVAE(config.setting, encoder, decoder, frame_step=config.frame_step, input_mask=input_mask)
     init_parameters(model, generator)
     if config.has_frozen_decoder:
         if load_decoder:

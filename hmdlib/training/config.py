@@ -100,6 +100,7 @@ _BOUNDS = (
     (("lr", "sigma_translation", "sigma_rotation", "data_minutes"), ">", 0),
     (("beta", "weight_decay", "grad_clip_norm"), ">=", 0),
 )
+_PROBABILITIES = ("dropout_rate", "dropout_both_hands", "dropout_head_only")
 
 # fields that change where/how a run executes, not what it computes
 RUNTIME_FIELDS = ("device",)
@@ -107,7 +108,15 @@ RUNTIME_FIELDS = ("device",)
 ELBO_ONLY_FIELDS = ("beta", "num_samples", "likelihood")
 """Fields that only Eq. (7) reads: posterior matching ignores them (and they leave its identity hash)."""
 
-ADDED_FIELDS = {"likelihood": "full_body", "objective": "elbo", "lr_schedule": "constant"}
+ADDED_FIELDS = {
+    "likelihood": "full_body",
+    "objective": "elbo",
+    "lr_schedule": "constant",
+    "input_mask": False,
+    "dropout_rate": 0.0,
+    "dropout_both_hands": 0.25,
+    "dropout_head_only": 0.0,
+}
 """Fields added after the first release, with their defaults: :meth:`RunConfig.identity_hash` includes one only
 when it differs from its default, so every run configured before it existed keeps its identity (its cache
 entries and finished sweep runs stay valid)."""
@@ -142,6 +151,13 @@ class RunConfig:
     ``lr_schedule``: ``"constant"`` or ``"cosine"`` (epoch e of E trains at
     ``lr (1 + cos(pi e / E)) / 2``, from ``lr`` down towards 0 at ``max_epochs``; :func:`learning_rate`),
     ``seed``.
+
+    Lost trackers (ours; docs/headset.md, "Lost trackers"): ``input_mask``, the encoder reads a per-frame
+    validity mask of head and hands (settings 1-4; :mod:`hmdlib.models.input_mask`); training then drops
+    hands at random (:mod:`hmdlib.training.dropout`): ``dropout_head_only``, the probability that an example
+    loses both hands over its whole history (head-only input), ``dropout_rate``, the probability that one
+    of the others has a run of lost frames, of both hands with probability ``dropout_both_hands``, else of
+    the left or the right one. Both need ``input_mask``.
 
     Data: ``data_source`` ("synthetic" or "real"), ``data_minutes`` and ``data_seed`` (synthetic),
     ``data_paths`` (real), ``frame`` ("pelvis" or "headset").
@@ -184,6 +200,10 @@ class RunConfig:
     data_seed: int = 0
     data_paths: tuple[str, ...] = field(default_factory=tuple)
     frame: str = "pelvis"
+    input_mask: bool = False
+    dropout_rate: float = 0.0
+    dropout_both_hands: float = 0.25
+    dropout_head_only: float = 0.0
     decoder_checkpoint: str = ""
     device: str = "auto"
 
@@ -240,6 +260,14 @@ class RunConfig:
                 "objective",
                 "posterior matching needs model 0's encoder and decoder: settings 3 and 4 only",
             )
+        for name in _PROBABILITIES:
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise bad(name, "is a probability: must be in [0, 1]")
+        if self.input_mask and self.setting == 0:
+            raise bad("input_mask", "setting 0 encodes the full body; only settings 1-4 take a validity mask")
+        for name in ("dropout_rate", "dropout_head_only"):
+            if getattr(self, name) > 0 and not self.input_mask:
+                raise bad(name, "drops tracked joints in training: needs input_mask = true")
         problem = _path_name_problem(self.name)
         if problem is not None:
             raise bad("name", f"not usable as a run folder name: {problem}")

@@ -34,6 +34,7 @@ from hmdlib.training.checkpoint import (
     save_checkpoint,
 )
 from hmdlib.training.config import RunConfig
+from hmdlib.training.dropout import draw_validity, has_dropout
 
 __all__ = [
     "TrainResult",
@@ -97,7 +98,23 @@ ObjectiveFn = Callable[[HmdVAE, Any, "torch.Generator | None"], dict[str, torch.
 def objective_function(config: RunConfig, device: torch.device | str = "cpu") -> ObjectiveFn:
     """``terms(model, batch, generator)`` of the config's objective: Eq. (7) (:func:`elbo_terms`) or
     posterior matching (:func:`posterior_matching_terms`, with model 0's encoder loaded, frozen, from
-    ``config.decoder_checkpoint``)."""
+    ``config.decoder_checkpoint``). With tracker dropout (:func:`~hmdlib.training.dropout.has_dropout`)
+    each batch first gets a random validity mask drawn from ``generator`` (:mod:`hmdlib.training.dropout`;
+    ``None``: a fresh one seeded with ``config.seed + 4``)."""
+    terms = _objective_terms(config, device)
+    if not has_dropout(config):
+        return terms
+    from hmdlib.models.input_mask import with_validity
+
+    def dropped(model, batch, generator):
+        masks = generator if generator is not None else torch.Generator().manual_seed(config.seed + 4)
+        B, L = batch.global_poses.shape[:2]
+        return terms(model, with_validity(batch, draw_validity(config, B, L, masks)), generator)
+
+    return dropped
+
+
+def _objective_terms(config: RunConfig, device: torch.device | str) -> ObjectiveFn:
     if config.objective == "elbo":
 
         def terms(model, batch, generator):
