@@ -164,10 +164,11 @@ def run(args) -> int:
         model=what,
     )
     held = frames.held.sum(0).tolist()
+    hands = "given to the model as its validity mask" if model.input_mask else "held at their last pose"
     print(
         f"{args.log}: {frames.raw_samples} samples ({frames.convention}; {frames.repeated_samples} repeated) -> "
-        f"{frames.num_frames} frames at {frames.fps:g} Hz; held (untracked) frames: head {held[0]}, "
-        f"left {held[1]}, right {held[2]}"
+        f"{frames.num_frames} frames at {frames.fps:g} Hz; untracked frames: head {held[0]} (held), "
+        f"left {held[1]}, right {held[2]} ({hands})"
     )
     print(
         f"wrote {bvh} (read back: joints within {position_error * 1000:.4f} mm, {angle_error:.1e} rad) and {npz}"

@@ -16,12 +16,15 @@ is put that far below the mean head height of the first ``seconds``. The calibra
 
 ``C = [[R_y(-psi), -R_y(-psi) o], [0, 1]]``, ``o = (x_0, floor, z_0)``: world poses ``T`` become ``C T``.
 
-**Lost trackers** (:func:`hold_last_valid`). Today's models have no input mask, so an invalid tracker is
-replaced by its **last valid pose** (before its first valid sample, by its first valid one), and the
-frames where this happened are reported (``held``). A hand may be lost for any length of time. The
-**head** is held across gaps of at most ``max_head_gap`` seconds (0.25 s by default); a longer head loss
-is an error (:class:`~hmdlib.headset.errors.HeadsetInputError` naming the time span), since without the
-head the body has no place. Models trained with dropouts (issue 13, item 2) will take a mask instead.
+**Lost trackers** (:func:`hold_last_valid`). An invalid tracker is replaced by its **last valid pose**
+(before its first valid sample, by its first valid one;
+:func:`hmdlib.models.input_mask.hold_last_valid_poses`), and the frames where this happened are reported
+(``held``). A hand may be lost for any length of time. The **head** is held across gaps of at most
+``max_head_gap`` seconds (0.25 s by default); a longer head loss is an error
+(:class:`~hmdlib.headset.errors.HeadsetInputError` naming the time span), since without the head the body
+has no place. A model without a validity mask streams the held hands; a model with one (``input_mask``,
+trained with tracker dropouts) is given the validity instead and ignores the held hand poses
+(:func:`hmdlib.headset.pipeline.stream_bodies`); the held head is fed to both as tracked.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import torch
 
 from hmdlib.data.preprocess import heading_angle, yaw_rotation
 from hmdlib.headset.errors import HeadsetInputError
+from hmdlib.models.input_mask import hold_last_valid_poses
 
 Tensor = torch.Tensor
 
@@ -120,21 +124,12 @@ def hold_last_valid(
     valid, or the head is lost for longer than ``max_head_gap`` seconds.
     """
     valid = torch.as_tensor(valid, dtype=torch.bool)
-    M, K = valid.shape
     names = ("head", "left hand", "right hand")
-    out = poses.clone()
-    for k in range(K):
-        v = valid[:, k]
-        if not v.any():
+    for k in range(valid.shape[1]):
+        if not valid[:, k].any():
             raise HeadsetInputError(f"the {names[k]} is never tracked (no valid sample after resampling)")
-        index = torch.where(v, torch.arange(M), torch.zeros(M, dtype=torch.long))
-        index = torch.cummax(index, 0).values  # the last valid frame at or before each frame
-        first = int(torch.nonzero(v)[0, 0])
-        index[:first] = first  # before the first valid frame: the first valid one
-        out[:, k] = poses[index, k]
-        if k == 0:
-            _check_head_gaps(v, fps, max_head_gap)
-    return out, ~valid
+    _check_head_gaps(valid[:, 0], fps, max_head_gap)
+    return hold_last_valid_poses(poses, valid), ~valid
 
 
 def _check_head_gaps(v: Tensor, fps: float, max_head_gap: float) -> None:

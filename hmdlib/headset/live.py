@@ -12,10 +12,11 @@ at the start only:
   offline it takes its first valid one).
 
 A sample with the time of the previous one replaces it (a repeat, the later kept); an earlier time, a bad
-shape, NaN in a valid sample or a non-unit quaternion raise
+shape or a non-unit quaternion raise
 :class:`~hmdlib.headset.errors.HeadsetInputError` and leave the state as it was. A head lost for longer
 than ``max_head_gap`` raises when the gap gets that long. :meth:`LiveHeadset.flush` at the end of a
-stream releases the frame that falls on the last sample.
+stream releases the frame that falls on the last sample. A tracker flagged valid with NaN/inf values or
+a position of exactly (0, 0, 0) is taken as lost (:func:`hmdlib.headset.log.reported_lost`).
 
     live = LiveHeadset("unity")
     predictor = StreamingPredictor(model, canonicalize="headset")
@@ -39,6 +40,7 @@ from hmdlib.headset.calibration import (
 )
 from hmdlib.headset.conventions import get_convention
 from hmdlib.headset.errors import HeadsetInputError
+from hmdlib.headset.log import reported_lost
 from hmdlib.headset.offsets import DEFAULT_OFFSETS, TrackerOffsets
 from hmdlib.headset.pipeline import joints_from_device
 from hmdlib.headset.resample import MAX_GAP, TrackedStream, interpolate_stream
@@ -100,6 +102,10 @@ class LiveHeadset:
         if not math.isfinite(t):
             raise HeadsetInputError(f"LiveHeadset.push: time must be finite, got {time!r}")
         valid = torch.as_tensor(valid, dtype=torch.bool)
+        positions = torch.as_tensor(positions, dtype=torch.float64)
+        quaternions = torch.as_tensor(quaternions, dtype=torch.float64)
+        if positions.shape == (3, 3) and quaternions.shape == (3, 4) and valid.shape == (3,):
+            valid = valid & ~reported_lost(positions, quaternions)  # NaN or (0, 0, 0): lost (log.py)
         poses = joints_from_device(
             positions, quaternions, valid, self.convention, self.offsets, "LiveHeadset.push"
         )

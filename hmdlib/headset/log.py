@@ -3,7 +3,9 @@
 Both formats hold, per sample, the time in seconds and for each tracker (``head``, ``left``, ``right``) a
 position (metres), a quaternion ``(x, y, z, w)`` and a validity flag, in one device convention
 (:mod:`hmdlib.headset.conventions`). Samples are in time order (equal times: a repeated sample).
-Values of an invalid tracker are ignored: empty, ``nan``, zeros (what some runtimes report) or stale.
+Values of an invalid tracker are ignored: empty, ``nan``, zeros (what some runtimes report) or stale. A
+tracker flagged valid whose values hold NaN/inf, or whose position is exactly (0, 0, 0) (what some runtimes
+report for a lost controller), is taken as lost too (:func:`reported_lost`), never fed to a model.
 
 **CSV** (``.csv``): optional ``# key: value`` lines first (``# convention: unity``), then a header with the
 25 columns ``time, head_px, head_py, head_pz, head_qx, head_qy, head_qz, head_qw, head_valid, left_px, ...,
@@ -42,7 +44,14 @@ from hmdlib.headset.offsets import TRACKERS
 
 Tensor = torch.Tensor
 
-__all__ = ["HeadsetLog", "read_headset_log", "write_headset_log", "LOG_FORMAT", "CSV_COLUMNS"]
+__all__ = [
+    "HeadsetLog",
+    "read_headset_log",
+    "write_headset_log",
+    "reported_lost",
+    "LOG_FORMAT",
+    "CSV_COLUMNS",
+]
 
 LOG_FORMAT = "hmdlib-headset-log"
 _FIELDS = ("px", "py", "pz", "qx", "qy", "qz", "qw", "valid")
@@ -50,11 +59,22 @@ CSV_COLUMNS = ("time", *(f"{t}_{f}" for t in TRACKERS for f in _FIELDS))
 """The 25 columns of the CSV format."""
 
 
+def reported_lost(positions: Tensor, quaternions: Tensor) -> Tensor:
+    """Samples that a runtime reports for a lost tracker whatever its flag says: NaN/inf in the position
+    or the quaternion, or the position exactly (0, 0, 0). positions [..., 3], quaternions [..., 4] -> [...] bool.
+    """
+    positions = torch.as_tensor(positions, dtype=torch.float64)
+    quaternions = torch.as_tensor(quaternions, dtype=torch.float64)
+    finite = torch.isfinite(positions).all(-1) & torch.isfinite(quaternions).all(-1)
+    return ~finite | (positions == 0).all(-1)
+
+
 @dataclass(frozen=True)
 class HeadsetLog:
     """A headset log in memory: times [N] float64 (s); positions [N, 3, 3] and quaternions [N, 3, 4]
     (x, y, z, w) float64, trackers in :data:`~hmdlib.headset.offsets.TRACKERS` order; valid [N, 3] bool;
-    convention: the name of its convention, or None when the file does not say; source: the file."""
+    convention: the name of its convention, or None when the file does not say; source: the file.
+    ``valid`` is the file's flags and not :func:`reported_lost` (NaN/inf, or a position of exactly zero)."""
 
     times: Tensor
     positions: Tensor
@@ -78,6 +98,8 @@ class HeadsetLog:
             )
         if self.convention is not None:
             get_convention(self.convention)
+        valid = torch.as_tensor(self.valid, dtype=torch.bool)
+        object.__setattr__(self, "valid", valid & ~reported_lost(self.positions, self.quaternions))
         self.check()
 
     @property
@@ -85,7 +107,8 @@ class HeadsetLog:
         return int(self.times.shape[0])
 
     def check(self) -> None:
-        """Valid samples finite with unit quaternions; timestamps finite and non-decreasing. Raises
+        """Valid samples with unit quaternions (NaN/inf ones are lost: :func:`reported_lost`); timestamps
+        finite and non-decreasing. Raises
         :class:`~hmdlib.headset.errors.HeadsetInputError` naming the file, sample and tracker."""
         t = self.times
         if not torch.isfinite(t).all():
@@ -97,14 +120,6 @@ class HeadsetLog:
             raise HeadsetInputError(
                 f"{self.source}: timestamps go backwards at sample {n} ({t[n - 1].item():.6f} s, then "
                 f"{t[n].item():.6f} s); samples must be in time order"
-            )
-        finite = torch.isfinite(self.positions).all(-1) & torch.isfinite(self.quaternions).all(-1)
-        bad = self.valid & ~finite
-        if bad.any():
-            n, k = (int(i) for i in torch.nonzero(bad)[0])
-            raise HeadsetInputError(
-                f"{self.source}: sample {n} (t = {t[n].item():.6f} s), {TRACKERS[k]}: NaN or inf in a sample "
-                f"flagged valid (flag it invalid if the tracker was lost)"
             )
         norm = torch.where(self.valid, self.quaternions.norm(dim=-1), torch.ones(()))
         bad = (norm - 1).abs() > QUATERNION_TOLERANCE

@@ -6,6 +6,7 @@
       -> calibrated: floor at y = 0, +Z the start heading (calibration)
       -> lost trackers held (calibration.hold_last_valid)
       -> StreamingPredictor(model, canonicalize="headset") frame by frame -> bodies [M, 22, 4, 4]
+         (a model with a validity mask gets the lost hands as its mask, not the held poses)
 
 :func:`headset_input` does all but the last step and returns a :class:`HeadsetInput`; :func:`stream_bodies`
 runs a model over it.
@@ -145,6 +146,9 @@ def stream_bodies(
     (the course's models) is accepted as an approximation: the window is expressed in the head's frame,
     whose origin is the head's ground point, where the model expects the pelvis's (a few centimetres off
     standing, more when bending); the caller is told so by the CLI. progress: a callable(frame) or None.
+    A model with ``input_mask`` is given each frame's validity (the hands as tracked after resampling; the
+    head as tracked, held over its short losses), so it never reads a held hand pose; another model streams
+    the held poses.
     """
     from hmdlib.models.streaming import StreamingPredictor
 
@@ -153,9 +157,13 @@ def stream_bodies(
     first = next(model.parameters())
     predictor = StreamingPredictor(model, jit=jit, canonicalize="headset")
     x = frames.poses.to(dtype=first.dtype, device=first.device)
+    valid = None
+    if getattr(model, "input_mask", False):
+        valid = frames.valid.clone()
+        valid[:, 0] = True  # the head is held over short losses (hold_last_valid); longer ones raised
     out = torch.empty(frames.num_frames, 22, 4, 4, dtype=torch.float64)
     for m in range(frames.num_frames):
-        out[m] = predictor.step(x[m]).double().cpu()
+        out[m] = predictor.step(x[m], None if valid is None else valid[m]).double().cpu()
         if progress is not None:
             progress(m)
     return out

@@ -60,9 +60,11 @@ def test_bad_files_are_named(tmp_path):
     path = _write(tmp_path, header + _row(0.02) + "\n" + _row(0.01) + "\n")
     with pytest.raises(HeadsetInputError, match="timestamps go backwards at sample 1"):
         read_headset_log(path)
-    path = _write(tmp_path, header + _row(0.0, head_p=("nan", "1.6", "0")) + "\n")
-    with pytest.raises(HeadsetInputError, match="head: NaN or inf in a sample flagged valid"):
-        read_headset_log(path)
+    # NaN in a sample flagged valid, or a position of exactly (0, 0, 0): a lost tracker, not an error
+    path = _write(tmp_path, header + _row(0.0, head_p=("nan", "1.6", "0")) + "\n" + _row(0.01) + "\n")
+    assert read_headset_log(path).valid[:, 0].tolist() == [False, True]
+    path = _write(tmp_path, header + _row(0.0, head_p=("0", "0", "0")) + "\n")
+    assert read_headset_log(path).valid[0].tolist() == [False, True, True]
     path = _write(tmp_path, header + _row(0.0, head_p=("x", "1.6", "0")) + "\n")
     with pytest.raises(HeadsetInputError, match=r"bad.csv:3 \(head_px\): 'x' is not a number"):
         read_headset_log(path)
