@@ -23,9 +23,14 @@ def unity_log():
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory):
     """A setting-2 model in the headset frame (smoke sizes, untrained) as an hmdlib checkpoint file."""
-    config = RunConfig.from_toml(ROOT / "configs" / "smoke.toml").replace(setting=2, frame="headset")
+    return untrained_checkpoint(tmp_path_factory.mktemp("model"), setting=2, frame="headset")
+
+
+def untrained_checkpoint(folder, **fields):
+    """The smoke config with ``fields``, untrained, saved as ``folder/checkpoint.pt`` -> (path, model)."""
+    config = RunConfig.from_toml(ROOT / "configs" / "smoke.toml").replace(**fields)
     model = build_model(config)
-    path = tmp_path_factory.mktemp("model") / "checkpoint.pt"
+    path = folder / "checkpoint.pt"
     save_checkpoint(
         path,
         {

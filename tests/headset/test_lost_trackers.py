@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 
-from hmdlib.checkpoint_io import CHECKPOINT_FORMAT, save_checkpoint
 from hmdlib.cli import main
 from hmdlib.headset import LiveHeadset, headset_input, stream_bodies, write_headset_log
 from hmdlib.headset.log import HeadsetLog, reported_lost
@@ -20,30 +19,14 @@ from hmdlib.models import StreamingPredictor
 from hmdlib.models.vae import build_model
 from hmdlib.training.config import RunConfig
 from tests.conftest import ROOT
+from tests.headset.conftest import untrained_checkpoint
 
 
 @pytest.fixture(scope="module")
 def masked_checkpoint(tmp_path_factory):
     """A setting-2 headset-frame model with a validity mask (smoke sizes, untrained) as a checkpoint."""
-    config = RunConfig.from_toml(ROOT / "configs" / "smoke.toml").replace(
-        setting=2, frame="headset", input_mask=True, dropout_rate=0.5
-    )
-    model = build_model(config)
-    path = tmp_path_factory.mktemp("masked") / "checkpoint.pt"
-    save_checkpoint(
-        path,
-        {
-            "format": CHECKPOINT_FORMAT,
-            "config": config.to_dict(),
-            "config_hash": config.identity_hash(),
-            "manifest_hash": "test",
-            "model_state": {k: v.clone() for k, v in model.state_dict().items()},
-            "metrics": {},
-            "history": [],
-            "finished": True,
-        },
-    )
-    return path, model.eval()
+    folder = tmp_path_factory.mktemp("masked")
+    return untrained_checkpoint(folder, setting=2, frame="headset", input_mask=True, dropout_rate=0.5)
 
 
 def test_reported_lost_samples():
