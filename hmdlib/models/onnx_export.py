@@ -181,7 +181,9 @@ def export_streaming_onnx(
         (default) for ``dynamo=True``. dynamo: use torch's dynamo exporter (torch.export + onnxscript,
         about 5-25 s against 1 s; module docstring) instead of the TorchScript-based one.
     -> ``path``, written atomically (:mod:`hmdlib.atomic_write`); the graph's metadata records the setting,
-    the history length and ``canonicalize`` for :class:`OnnxStreamingPredictor`.
+    the history length, ``canonicalize`` and ``input_mask`` for :class:`OnnxStreamingPredictor`. A model
+    with ``input_mask`` gets the ``valid`` input (module docstring); one without keeps the graph it had,
+    and :class:`OnnxStreamingPredictor` holds its lost hands on the host, as StreamingPredictor does.
     Raises :class:`~hmdlib.errors.ConfigError` for what cannot be exported (setting 0, another dtype, an
     unknown ``canonicalize``, too low an opset, not an HmdVAE).
     """
