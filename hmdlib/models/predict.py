@@ -63,7 +63,12 @@ def encode_every_frame(model: HmdVAE, features: Tensor):
 
 
 def frame_canonical_inputs(
-    model: HmdVAE, batch, frame: str, keep_height: bool = True, validity: Tensor | None = None
+    model: HmdVAE,
+    batch,
+    frame: str,
+    keep_height: bool = True,
+    validity: Tensor | None = None,
+    at: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Encoder inputs of every frame t expressed in the canonical frame *of t*, as in training.
 
@@ -74,23 +79,32 @@ def frame_canonical_inputs(
 
     batch: a ``WindowBatch`` with global_poses [B, L, 22, 4, 4]; validity: [B, L, 3] bool or None (all
     tracked), read by a model with ``input_mask`` (39 numbers per frame instead of 36)
-    -> (features [B, L, F] or [B, L, T, F], C [B, L, 4, 4])
+    -> (features [B, L, F] or [B, L, T, F], C [B, L, 4, 4]). at: [B] frame indices, one per window: only
+    those frames' inputs, (features [B, F] or [B, T, F], C [B, 4, 4]) (what :func:`predict_frames` needs).
     """
     poses = batch.global_poses
-    C = canonical_transforms(poses, frame, keep_height)  # [B, L, 4, 4]
+    B, L = poses.shape[:2]
+    rows = torch.arange(B, device=poses.device)[:, None]
+    t = torch.arange(L, device=poses.device)[None].expand(B, L) if at is None else at.reshape(B, 1)
+    now = poses if at is None else poses[rows, t]  # [B, L', 22, 4, 4]
+    C = canonical_transforms(now, frame, keep_height)  # [B, L', 4, 4]
+
+    def out(x: Tensor) -> tuple[Tensor, Tensor]:
+        return (x, C) if at is None else (x[:, 0], C[:, 0])
+
     if model.setting == 0:
-        return se3.to_features(C[:, :, None] @ poses).flatten(-2), C
-    hh = poses[:, :, list(HEAD_AND_HANDS)]  # [B, L, 3, 4, 4]
+        return out(se3.to_features(C[:, :, None] @ now).flatten(-2))
+    hh = now[:, :, list(HEAD_AND_HANDS)]  # [B, L', 3, 4, 4]
     if not model.is_sequence_model:
-        return model.head_and_hands_inputs(se3.to_features(C[:, :, None] @ hh), validity), C
+        valid = validity if validity is None or at is None else validity[rows, t]
+        return out(model.head_and_hands_inputs(se3.to_features(C[:, :, None] @ hh), valid))
     T = model.encoder.history
-    L = poses.shape[1]
-    idx = (
-        torch.arange(L, device=poses.device)[:, None] + torch.arange(-T + 1, 1, device=poses.device)
-    ).clamp(min=0)
-    history = C[:, :, None, None] @ hh[:, idx]  # [B, L, T, 3, 4, 4]
-    valid = None if validity is None else validity[:, idx]
-    return model.head_and_hands_inputs(se3.to_features(history), valid), C
+    idx = (t[..., None] + torch.arange(-T + 1, 1, device=poses.device)).clamp(min=0)  # [B, L', T]
+    history = (
+        C[:, :, None, None] @ poses[:, :, list(HEAD_AND_HANDS)][rows[..., None], idx]
+    )  # [B, L', T, 3, 4, 4]
+    valid = None if validity is None else validity[rows[..., None], idx]
+    return out(model.head_and_hands_inputs(se3.to_features(history), valid))
 
 
 def held_batch(batch, validity: Tensor):
@@ -121,14 +135,14 @@ def _check_validity(validity, shape: tuple[int, int], what: str) -> Tensor | Non
     return validity
 
 
-def _inputs(model, batch, windows, validity):
+def _inputs(model, batch, windows, validity, at=None):
     """Encoder inputs (features, C) of a batch under ``validity`` (None: all tracked): the mask for a
-    masked model, the held poses for another."""
+    masked model, the held poses for another (:func:`frame_canonical_inputs`, ``at`` as there)."""
     if validity is not None and not model.input_mask:
         batch, validity = held_batch(batch, validity.to(batch.global_poses.device)), None
     if validity is not None:
         validity = validity.to(batch.global_poses.device)
-    return frame_canonical_inputs(model, batch, windows.frame, windows.keep_height, validity)
+    return frame_canonical_inputs(model, batch, windows.frame, windows.keep_height, validity, at)
 
 
 @torch.no_grad()
@@ -234,8 +248,9 @@ def predict_frames(
     for begin in range(0, len(w), batch_size):
         rows = slice(begin, begin + batch_size)
         batch = windows.batch(w[rows]).to(device)
-        features, _ = _inputs(model, batch, windows, None if validity is None else validity[rows])
-        q = model.encode_features(features[torch.arange(len(features)), f[rows].to(device)])
+        v = None if validity is None else validity[rows]
+        features, _ = _inputs(model, batch, windows, v, at=f[rows].to(device))
+        q = model.encode_features(features)
         locs.append(q.loc)
         scales.append(q.scale)
     q = Normal(torch.cat(locs), torch.cat(scales)) if locs else Normal(torch.zeros(0, model.latent_dim), 1.0)

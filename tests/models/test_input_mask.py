@@ -12,11 +12,12 @@ import math
 import pytest
 import torch
 
+from hmdlib.data.preprocess import canonical_transforms
 from hmdlib.errors import ConfigError, StreamingInputError
 from hmdlib.geometry import se3
 from hmdlib.models import StreamingPredictor, build_model, predict
 from hmdlib.models.input_mask import hold_last_valid_poses, mask_features, with_validity
-from hmdlib.models.predict import held_batch
+from hmdlib.models.predict import held_batch, predict_frames
 from hmdlib.skeleton import HEAD_AND_HANDS
 from hmdlib.training import RunConfig, train
 from hmdlib.training.dropout import draw_validity
@@ -259,3 +260,18 @@ def test_bad_validity_is_a_named_error_and_leaves_the_state():
     plain.reset()
     with pytest.raises(StreamingInputError, match="first frame"):
         plain.step(poses[0], torch.tensor([True, True, False]))
+
+
+@pytest.mark.parametrize("setting", [1, 2])
+@pytest.mark.parametrize("masked", [True, False])
+def test_predict_frames_equals_predict_at_those_frames(setting, masked):
+    """predict_frames computes only the chosen frames' inputs: the same bodies as predict's at them."""
+    test = tiny_data(frame="headset").test.subset(torch.arange(3))
+    model = tiny_model(setting, masked)
+    validity = window_validity().expand(3, 64, 3).clone()
+    w, f = torch.tensor([0, 1, 2, 2, 0]), torch.tensor([63, 0, 40, 7, 25])
+    C = canonical_transforms(test.batch(w).global_poses[torch.arange(5), f], "headset")  # of frame t
+    for v in (None, validity):
+        want = C[:, None] @ predict(model, test, validity=v)[w, f]  # predict_frames: in the frame of t
+        got, q = predict_frames(model, test, w, f, validity=None if v is None else v[w])
+        assert (got - want).abs().max() < 1e-5 and q.loc.shape == (5, model.latent_dim)
