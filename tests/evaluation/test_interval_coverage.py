@@ -92,7 +92,7 @@ def test_over_confident_samplers_score_much_lower_and_too_wide_ones_higher():
 
 
 def test_numpy_linear_quantiles_at_20_samples_hold_about_82_percent():
-    """The count of issue 14 (numpy.quantile's default linear rule): ~81.8 % for a Gaussian, not 90.5 %."""
+    """Issue 14's "about 82 %" is numpy.quantile's default linear rule: ~81.8 % for a Gaussian, not 90.5 %."""
     rng = np.random.default_rng(0)
     m = 201_000  # 67,000 examples of one joint with 3 coordinates
     x, y = rng.standard_normal((m, 20)), rng.standard_normal(m)
