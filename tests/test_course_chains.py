@@ -1,4 +1,5 @@
-"""Notebook 05's shipped MCMC chains: converged, run on the shipped models at this world's inputs, verified on load."""
+"""Notebooks 05 and 06's shipped MCMC chains (emcee, NUTS, HMC): converged, run on the shipped models at this
+world's inputs, verified on load."""
 
 from __future__ import annotations
 
@@ -19,11 +20,12 @@ from hmdlib.course import (
     log_target_mismatch,
     mcmc_inputs,
 )
-from hmdlib.course.chains import MCMC_SETTINGS, train_chains
+from hmdlib.course.chains import HAMILTONIAN_SETTINGS, MCMC_SETTINGS, train_chains
 from hmdlib.errors import ConfigError
 from hmdlib.inference import HeadHandsLatentPosterior, arviz_diagnostics, split_rhat
 
 TINY = {"num_steps": 120, "burn_in": 20, "thin": 10}
+TINY_NUTS = {"num_chains": 2, "warmup_steps": 6, "num_samples": 6, "max_tree_depth": 3}
 
 
 @pytest.fixture(scope="module")
@@ -69,6 +71,27 @@ def test_the_shipped_chains_are_converged_and_belong_to_the_shipped_target(name,
     assert log_target_mismatch(runs, _target(model3, mcmc_inputs(world)[name])) < 0.01
 
 
+@pytest.mark.parametrize("sampler", ["nuts", "hmc"])
+@pytest.mark.parametrize("name", MCMC_INPUTS)
+def test_the_shipped_hamiltonian_chains_are_converged_and_belong_to_the_shipped_target(
+    name, sampler, world, model3
+):
+    (runs,) = load_chains(world, [name], sampler=sampler).values()
+    (r,) = runs
+    s = HAMILTONIAN_SETTINGS
+    assert r.sampler == sampler and r.burn_in == s["warmup_steps"]
+    assert r.chain.shape == (s["warmup_steps"] + s["num_samples"], s["num_chains"], model3.latent_dim)
+    d = r.diagnostics()  # ArviZ: rank-normalised R-hat, bulk / tail ESS over the kept draws of the 4 chains
+    assert d["rhat"].max() < 1.01
+    assert d["ess_bulk"].min() > 400 and d["ess_tail"].min() > 400
+    kept = slice(r.burn_in, None)
+    assert not r.sample_stats["diverging"][kept].any()
+    # every gradient is counted: the iterations' leapfrog steps, plus the start checks and Pyro's step-size search
+    assert s["num_chains"] + r.sample_stats["n_steps"].sum() <= r.num_gradient_evaluations
+    assert r.num_gradient_evaluations < 1.05 * r.sample_stats["n_steps"].sum()
+    assert log_target_mismatch(runs, _target(model3, mcmc_inputs(world)[name])) < 0.01
+
+
 def test_the_recipe_writes_chains_that_load_and_are_checked(tmp_path, world, model3):
     for f in WEIGHTS_DIR.glob("model[03].*"):  # the models the chains name, as shipped
         shutil.copy(f, tmp_path)
@@ -107,7 +130,34 @@ def test_the_recipe_writes_chains_that_load_and_are_checked(tmp_path, world, mod
         load_chains(world, ["ambiguous"], folder=tmp_path)
 
 
+def test_the_recipe_runs_nuts_and_the_files_load_as_the_live_run(tmp_path, world, model3):
+    for f in WEIGHTS_DIR.glob("model[03].*"):
+        shutil.copy(f, tmp_path)
+    train_chains(["unambiguous"], tmp_path, settings=TINY_NUTS, sampler="nuts")
+    manifest = json.loads((tmp_path / "nuts_unambiguous.json").read_text())
+    assert manifest["sampler"] == "nuts" and manifest["settings"]["num_chains"] == 2
+    assert manifest["diagnostics"]["gradient_evaluations"] > 0
+    (shipped,) = load_chains(world, ["unambiguous"], folder=tmp_path, sampler="nuts")["unambiguous"]
+    (live,) = load_chains(
+        world, ["unambiguous"], run=True, start_model=model3, settings=TINY_NUTS, sampler="nuts"
+    )["unambiguous"]
+    np.testing.assert_allclose(shipped.chain, live.chain, rtol=0, atol=1e-5)  # the file's chain is float32
+    np.testing.assert_array_equal(shipped.sample_stats["n_steps"], live.sample_stats["n_steps"])
+    assert shipped.num_gradient_evaluations == live.num_gradient_evaluations
+    assert log_target_mismatch([shipped], _target(model3, mcmc_inputs(world)["unambiguous"])) < 0.01
+    with pytest.raises(CourseModelError, match="not shipped"):
+        load_chains(world, ["ambiguous"], folder=tmp_path, sampler="nuts")
+    with pytest.raises(CourseModelError, match="not shipped"):
+        load_chains(world, ["unambiguous"], folder=tmp_path, sampler="hmc")
+
+
 def test_bad_settings_and_inputs_are_clear_errors(tmp_path, world):
+    with pytest.raises(ConfigError, match="sampler 'gibbs' unknown"):
+        train_chains(["ambiguous"], tmp_path, sampler="gibbs")
+    with pytest.raises(ConfigError, match="sampler 'gibbs' unknown"):
+        load_chains(world, sampler="gibbs")
+    with pytest.raises(ConfigError, match="nuts settings: unknown keys"):
+        train_chains(["ambiguous"], tmp_path, settings={"num_steps": 10}, sampler="nuts")
     with pytest.raises(ConfigError, match="unknown keys"):
         train_chains(["ambiguous"], tmp_path, settings={"steps": 10})
     with pytest.raises(ConfigError, match="unknown"):

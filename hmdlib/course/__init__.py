@@ -2,10 +2,19 @@
 
 :mod:`hmdlib.course.recipe` says what is trained and how (``hmd course train``);
 :mod:`hmdlib.course.shipped` is the file format, verified on every load; :mod:`hmdlib.course.chains` the
-converged MCMC chains of notebook 05 (``hmd course mcmc``), shipped and verified the same way.
+converged MCMC chains of notebooks 05 and 06 (``hmd course mcmc``: emcee, NUTS, HMC), shipped and verified the
+same way.
 """
 
-from hmdlib.course.chains import MCMC_INPUTS, MCMC_SETTINGS, load_chains, log_target_mismatch, mcmc_inputs
+from hmdlib.course.chains import (
+    HAMILTONIAN_SETTINGS,
+    MCMC_INPUTS,
+    MCMC_SETTINGS,
+    SAMPLERS,
+    load_chains,
+    log_target_mismatch,
+    mcmc_inputs,
+)
 from hmdlib.course.loading import (
     CourseModels,
     check_shipped,
@@ -39,9 +48,11 @@ __all__ = [
     "BETAS",
     "BETAS_BEYOND",
     "CONFIG_DIR",
+    "HAMILTONIAN_SETTINGS",
     "MCMC_INPUTS",
     "MCMC_SETTINGS",
     "MLP_OPTIONS",
+    "SAMPLERS",
     "WEIGHTS_DIR",
     "WORLDS",
     "CourseModelError",
