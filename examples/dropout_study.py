@@ -21,6 +21,10 @@ lost wrist) beside the error of its mean. Train the two models first::
     .venv/bin/python examples/dropout_study.py                       # the synthetic test split
     .venv/bin/python examples/dropout_study.py --real ../shared/data/bandai   # Bandai's test split
 
+and, on real motion, configs/dropout/real_model2{,_masked}.toml the same way (runs/dropout_real_model2{,_masked}),
+then ``examples/dropout_study.py --held runs/dropout_real_model2/checkpoint.pt --masked
+runs/dropout_real_model2_masked/checkpoint.pt`` (their own data's test split: Bandai's).
+
 The functions (:func:`scenario_validity`, :func:`dropout_rows`) are what tests/headset/test_dropout_study.py
 checks over every test window of tiny models.
 """
@@ -160,30 +164,34 @@ def main() -> None:
     p.add_argument("--held", type=Path, default=Path("runs/dropout_model2/checkpoint.pt"))
     p.add_argument("--masked", type=Path, default=Path("runs/dropout_model2_masked/checkpoint.pt"))
     p.add_argument(
-        "--real", type=Path, default=None, help="score the test split of this real motion (folder)"
+        "--real",
+        type=Path,
+        default=None,
+        help="score the test split of this real motion (default: the models' data)",
     )
     p.add_argument("--samples", type=int, default=10)
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    from hmdlib.data.datasets import prepare_real, prepare_synthetic
+    from hmdlib.cli.train import prepare_data
+    from hmdlib.data.datasets import prepare_real
     from hmdlib.training import load_checkpoint
 
-    held, held_config, _ = load_checkpoint(args.held, "cpu")
+    held, _, _ = load_checkpoint(args.held, "cpu")
     masked, config, _ = load_checkpoint(args.masked, "cpu")
     if held.input_mask or not masked.input_mask:
         raise SystemExit(
             f"--held must be a model without input_mask and --masked one with it ({args.held}, {args.masked})"
         )
-    if args.real is None:
-        data = prepare_synthetic(config.data_minutes, config.data_seed, config.frame)
-        windows, title = (
-            data.test,
-            f"synthetic test split ({config.data_minutes:g} min world, seed {config.data_seed})",
-        )
-    else:
+    if args.real is not None:
         windows = prepare_real([args.real], frame=config.frame).test
         title = f"real motion: the test split of {args.real} ({config.frame} frame)"
+    else:  # the test split of the data the masked model was trained on
+        windows = prepare_data(config).test
+        if config.data_source == "synthetic":
+            title = f"synthetic test split ({config.data_minutes:g} min world, seed {config.data_seed})"
+        else:
+            title = f"real motion: the test split of {', '.join(config.data_paths)} ({config.frame} frame)"
     print(format_table(dropout_rows(held, masked, windows, args.samples), title))
 
 
