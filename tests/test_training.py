@@ -158,10 +158,17 @@ def test_training_reduces_the_loss_and_writes_a_complete_checkpoint(tmp_path, ca
     assert meta["metrics"]["loss"] == min(losses)
 
 
-@pytest.mark.parametrize("schedule", ["constant", "cosine"])
-def test_resumed_run_equals_uninterrupted_run(tmp_path, schedule):
+DROPOUTS = dict(input_mask=True, dropout_rate=0.5, dropout_head_only=0.1)  # masks from the seeded generators
+
+
+@pytest.mark.parametrize(
+    "schedule, extra",
+    [("constant", {}), ("cosine", {}), ("constant", DROPOUTS)],
+    ids=["constant", "cosine", "dropouts"],
+)
+def test_resumed_run_equals_uninterrupted_run(tmp_path, schedule, extra):
     data = tiny_training_data()
-    config = tiny(2, max_epochs=2, lr_schedule=schedule)
+    config = tiny(2, max_epochs=2, lr_schedule=schedule, **extra)
     full = train(config, data, tmp_path / "full")
 
     def interrupt(epoch, entry):
