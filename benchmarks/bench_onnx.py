@@ -6,7 +6,8 @@
 Batch 1, one thread (``torch.set_num_threads(1)``; onnxruntime with one intra-op thread), a live stream in
 world coordinates (``canonicalize="headset"``, models in the headset frame), for the paper-sized model 4
 (hidden 256, convolutions of 128 channels) and the streaming-sized one of configs/streaming/model4.toml
-(hidden 128, 64 channels); random weights (latency only). Candidates, per model:
+(hidden 128, 64 channels), and the latter with a validity mask (``input_mask``) streamed with the left hand
+lost in every step; random weights (latency only). Candidates, per model:
 
 * naive: each step re-encodes the whole 16-frame window expressed in the newest head pose's frame
   (``model.encode_features`` + ``model.decode`` under ``no_grad``), the world-frame analogue of
@@ -48,7 +49,12 @@ ROOT = Path(__file__).resolve().parents[1]
 MODELS = {
     "paper-sized": RunConfig.from_toml(ROOT / "configs" / "model4.toml"),
     "streaming-sized": RunConfig.from_toml(ROOT / "configs" / "streaming" / "model4.toml"),
+    # with a validity mask (docs/headset.md, "Lost trackers"), streamed with the left hand lost
+    "streaming-sized, masked": RunConfig.from_toml(ROOT / "configs" / "streaming" / "model4.toml").replace(
+        input_mask=True
+    ),
 }
+LEFT_LOST = torch.tensor([True, False, True])
 
 
 def world_frames() -> list[torch.Tensor]:
@@ -90,9 +96,10 @@ def candidates(folder: Path) -> dict:
         path = export_streaming_onnx(model, folder / f"{label}.onnx", canonicalize="headset")
         ort_step = OnnxStreamingPredictor(path, threads=1)
         session, history = ort_step.session, ort_step._history
+        extra = {"valid": LEFT_LOST.float().numpy()} if model.input_mask else {}
 
-        def bare(x, session=session, history=history):
-            return session.run(None, {"head_and_hands": x.numpy(), "history": history})
+        def bare(x, session=session, history=history, extra=extra):
+            return session.run(None, {"head_and_hands": x.numpy(), "history": history, **extra})
 
         dynamo_path = export_streaming_onnx(model, folder / f"{label}-dynamo.onnx", "headset", dynamo=True)
         dynamo_step = OnnxStreamingPredictor(dynamo_path, threads=1)
@@ -102,18 +109,26 @@ def candidates(folder: Path) -> dict:
             "onnxruntime": ort_step.step,
             "onnxruntime, dynamo graph": dynamo_step.step,
         }
+        if model.input_mask:  # every step with the left hand lost
+            steps = {name: _left_lost(fn) for name, fn in steps.items()}
         if label == "paper-sized":
             steps = {"naive": naive_world(model), **steps}
         reference = StreamingPredictor(model, canonicalize="headset")
+        reference_step = _left_lost(reference.step) if model.input_mask else reference.step
         worst = {name: 0.0 for name in steps}
         for f in frames:
-            want = reference.step(f)
+            want = reference_step(f)
             for name, fn in steps.items():
                 worst[name] = max(worst[name], (fn(f) - want).abs().max().item())
         for name, fn in steps.items():
             out[(size, name, f"max |diff| vs eager {worst[name]:.1e}")] = fn
         out[(size, "onnxruntime session.run only", "")] = bare
     return out
+
+
+def _left_lost(step):
+    """A step with the left hand flagged lost (``step(x, valid)``)."""
+    return lambda x: step(x, LEFT_LOST)
 
 
 def measure(steps: dict, repeats: int, rounds: int) -> dict:
