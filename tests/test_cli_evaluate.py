@@ -274,7 +274,7 @@ def test_cli_a_window_subset_is_stated(folders, tmp_path, fake_generator, capsys
     [
         (["--save-baseline", "x.pt", "--baseline-file", "y.pt"], "only with --baseline"),
         (["--test-data", "synthetic"], "no whole-dataset form"),
-        (["--samples", "3"], "needs --checkpoint and --mode sample"),
+        (["--samples", "3"], "needs --checkpoint or --course-model, and --mode sample"),
         (["--every", "0"], "--every: must be a positive integer"),
         (["--interval-level", "90"], "--interval-level: must be strictly between 0 and 1"),
     ],
@@ -286,6 +286,39 @@ def test_cli_bad_combinations_are_named(extra, message, capsys):
     except SystemExit as exc:  # argparse's own errors (mutually exclusive options)
         code = exc.code
     assert code == 2 and message in capsys.readouterr().err
+
+
+def test_cli_scores_a_shipped_course_model_as_its_manifest_does(tmp_path, capsys):
+    from hmdlib.course import course_metrics, course_world, load_course_model
+
+    out = tmp_path / "model2.json"
+    code, text, _ = _run(
+        ["evaluate", "--course-model", "model2", "--every", "64", "--output", str(out)], capsys
+    )
+    assert code == 0 and "model2-mean on course world 'course'" in text
+    payload = json.loads(out.read_text())
+    assert (
+        payload["method"]["kind"] == "course_model" and payload["start_frame"] == 15
+    )  # the manifest's frames
+    data = course_world("course")
+    expected = course_metrics(load_course_model("model2", data), data, stride=64)
+    got = payload["results"][0]["metrics"]
+    for key in ("position_error_cm", "legs_position_error_cm", "velocity_error_cm_s"):
+        assert got[key] == pytest.approx(expected[key], rel=1e-5), key
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--course-model", "model9"], "course model 'model9' is not shipped"),
+        (["--course-model", "mlp16", "--mode", "sample"], "'mlp16' is a baseline, not a VAE"),
+        (["--course-model", "model2", "--frame", "headset"], "was trained in the pelvis frame"),
+        (["--course-model", "model2", "--data", "synthetic"], "--course-model and --data"),
+    ],
+)
+def test_cli_course_model_errors_are_named(argv, message, capsys):
+    code, _, err = _run(["evaluate", *argv], capsys)
+    assert code == 2 and message in err
 
 
 @pytest.mark.real_data

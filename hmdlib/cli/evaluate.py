@@ -4,12 +4,14 @@
     hmd evaluate --baseline knn --history 16 [--data synthetic | --data bandai | --data PATH ...]
     hmd evaluate --baseline mlp --data bandai --test-data cmu amass --save-baseline runs/mlp.pt
     hmd evaluate --baseline-file runs/mlp.pt --test-data cmu amass
+    hmd evaluate --course-model model4_matched_variance --mode sample --samples 20 --every 16
 
 What is scored:
 
 * without --test-data, the test split of --data (5 % of each dataset's sequences, held out), and the output
   says so: "test split, n of N windows". A checkpoint uses the data of its own config unless --data says
-  otherwise; an empty split is an error naming the data.
+  otherwise; an empty split is an error naming the data. A shipped course model (--course-model, see
+  `hmd course list`) is scored on the test split of the course world it was trained on.
 * --test-data SOURCE ...: every 64-frame window (stride 4) of each source, no split, one result (and one
   table row) per source; every file left out (shorter than 64 frames at 30 Hz, or rejected by its importer)
   is named.
@@ -52,6 +54,11 @@ def add_parser(subparsers) -> None:
     )
     what.add_argument(
         "--baseline-file", type=Path, help="a fitted baseline written by --save-baseline (not refitted)"
+    )
+    what.add_argument(
+        "--course-model",
+        metavar="NAME",
+        help="a model shipped with the course (`hmd course list`), on its world's test split",
     )
     p.add_argument(
         "--data",
@@ -117,7 +124,7 @@ def add_parser(subparsers) -> None:
         metavar="PATH",
         help="--baseline: write the fitted baseline",
     )
-    add_start_frame_option(p)
+    add_start_frame_option(p, default=None, default_text="0; a course model: 15, as in its manifest")
     p.add_argument(
         "--label",
         type=path_name,
@@ -153,14 +160,22 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise ConfigError(
             "--test-data: 'synthetic' has no whole-dataset form; its test split is --data synthetic"
         )
+    if args.course_model is not None and args.data is not None:
+        raise ConfigError(
+            "--course-model and --data: a course model is scored on its own world's test split (or on --test-data)"
+        )
     if args.test_data is not None and args.data is not None and args.baseline is None:
         raise ConfigError(
             "--data and --test-data: nothing is fitted here, so --data would be unused; give --test-data only"
         )
     if args.samples < 1:
         raise ConfigError(f"--samples: must be a positive integer, got {args.samples}")
-    if args.samples > 1 and (args.mode != "sample" or args.checkpoint is None):
-        raise ConfigError("--samples: more than one pose per frame needs --checkpoint and --mode sample")
+    if args.samples > 1 and (
+        args.mode != "sample" or (args.checkpoint is None and args.course_model is None)
+    ):
+        raise ConfigError(
+            "--samples: more than one pose per frame needs --checkpoint or --course-model, and --mode sample"
+        )
     if not 0.0 < args.interval_level < 1.0:
         raise ConfigError(
             f"--interval-level: must be strictly between 0 and 1 (e.g. 0.9), got {args.interval_level}"
@@ -178,6 +193,8 @@ def run(args: argparse.Namespace) -> int:
     from hmdlib.evaluation.scoring import evaluate_method, format_results_table
 
     _check_arguments(args)
+    if args.start_frame is None and args.course_model is None:
+        args.start_frame = 0
     data = None
     method: dict
     if args.checkpoint is not None:
@@ -202,6 +219,36 @@ def run(args: argparse.Namespace) -> int:
             "samples": args.samples,
             "seed": args.seed,
             "trained_on": metadata.get("manifest_hash"),
+        }
+    elif args.course_model is not None:
+        from hmdlib.course import WORLDS, course_world, load_course_model, read_manifest
+
+        manifest = read_manifest(args.course_model)  # an unknown name is a CourseModelError naming it
+        world = manifest["world"]["name"]
+        frame = WORLDS[world]["frame"]
+        if args.frame is not None and args.frame != frame:
+            raise ConfigError(
+                f"--frame {args.frame}: course model {args.course_model!r} was trained in the {frame} frame"
+            )
+        if args.test_data is None:
+            data = course_world(world, args.cache_dir)
+        predictor = load_course_model(args.course_model, data)  # checks the world's fingerprint
+        if args.start_frame is None:  # the manifest's metrics start at the first frame with a full history
+            from hmdlib.course.shipped import START_FRAME
+
+            args.start_frame = START_FRAME
+        sampled = hasattr(predictor, "encode")  # a VAE (the shipped MLP baseline predicts one pose)
+        if args.mode == "sample" and not sampled:
+            raise ConfigError(f"--mode sample: course model {args.course_model!r} is a baseline, not a VAE")
+        sources = [f"course world {world!r}"]
+        label = args.label or f"{args.course_model}-{args.mode}"
+        method = {
+            "kind": "course_model",
+            "course_model": args.course_model,
+            "sha256": manifest["sha256"],
+            "mode": args.mode,
+            "samples": args.samples,
+            "seed": args.seed,
         }
     elif args.baseline_file is not None:
         from hmdlib.evaluation.baselines import load_baseline
@@ -269,7 +316,7 @@ def run(args: argparse.Namespace) -> int:
     results = evaluate_method(
         predictor,
         sets,
-        mode=args.mode if args.checkpoint is not None else "mean",
+        mode=args.mode if args.checkpoint is not None or args.course_model is not None else "mean",
         num_samples=args.samples,
         generator=generator,
         windows=args.every,

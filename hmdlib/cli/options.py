@@ -32,13 +32,15 @@ def add_cache_dir_option(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def add_start_frame_option(parser: argparse.ArgumentParser) -> None:
+def add_start_frame_option(
+    parser: argparse.ArgumentParser, default: int | None = 0, default_text: str = "0"
+) -> None:
     """``--start-frame``: the first frames of each test window that the metrics leave out."""
     parser.add_argument(
         "--start-frame",
         type=int,
-        default=0,
-        help="leave the first frames of each test window out (default 0)",
+        default=default,
+        help=f"leave the first frames of each test window out (default {default_text})",
     )
 
 
