@@ -18,7 +18,10 @@ both feet on the floor (the legs follow from the head and hands). The target is
 Printed, per d and frame:
 
 1. emcee's cost per step, ``vectorize=True`` (one batched decoder call per half-ensemble) against
-   ``vectorize=False`` (one call per walker), the same walkers and seed; target: >= 20x.
+   ``vectorize=False`` (one call per walker), the same walkers and seed, for W = 2d + 2 walkers and the
+   ``--speed-walkers`` sizes (64 and 128); target: >= 20x. W calls of one row against two of W/2 rows: the
+   speed-up is at most W/2 (17 for the 34 walkers at d = 16), reached if W/2 rows cost what one does.
+   ``--speed-only`` prints only this.
 2. emcee (W = 2d + 2 walkers from q), HMC and NUTS (4 chains from q, step size and diagonal mass matrix
    adapted): ArviZ's rank-normalised R-hat (max over z), bulk ESS (min over z), ESS per second and per
    target evaluation (emcee: log-density rows; HMC/NUTS: gradient evaluations), divergences, and how many
@@ -184,6 +187,16 @@ def main():
     parser.add_argument(
         "--depth", type=int, default=5, help="NUTS max tree depth (2^depth - 1 leapfrog steps)"
     )
+    parser.add_argument(
+        "--speed-walkers",
+        type=int,
+        nargs="*",
+        default=[64, 128],
+        help="more ensemble sizes for emcee's per-step speed-up (default 64 128)",
+    )
+    parser.add_argument(
+        "--speed-only", action="store_true", help="only emcee's per-step speed-up (no chains)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     cache = args.cache_dir or default_cache_dir() / "bench_samplers"
@@ -213,11 +226,19 @@ def main():
             rng = np.random.default_rng(0)
             init = initial_from_samples(q_draws, walkers, rng)
 
-            per_vec, per_loop = emcee_speed(posterior, init, steps_vec=50, steps_loop=max(5, int(20 * scale)))
-            print(
-                f"  emcee per step, W = {walkers}: vectorised {1e3 * per_vec:.2f} ms, per walker "
-                f"{1e3 * per_loop:.1f} ms: {per_loop / per_vec:.0f}x (target >= 20x)"
-            )
+            # W per-walker calls against 2 calls of W/2 rows: at most W/2 times faster, reached only if a
+            # batch of W/2 rows cost what one row does
+            for size in [walkers, *[w for w in args.speed_walkers if w != walkers]]:
+                start = initial_from_samples(q_draws, size, np.random.default_rng(0))
+                per_vec, per_loop = emcee_speed(
+                    posterior, start, steps_vec=50, steps_loop=max(5, int(20 * scale))
+                )
+                print(
+                    f"  emcee per step, W = {size}: vectorised {1e3 * per_vec:.2f} ms, per walker "
+                    f"{1e3 * per_loop:.1f} ms: {per_loop / per_vec:.0f}x (target >= 20x; bound W/2 = {size // 2})"
+                )
+            if args.speed_only:
+                continue
 
             t0 = time.perf_counter()
             e = run_emcee(posterior.log_prob, init, num_steps=emcee_steps, burn_in=emcee_burn, seed=0)
