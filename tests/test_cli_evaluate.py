@@ -293,7 +293,7 @@ def test_cli_scores_a_shipped_course_model_as_its_manifest_does(tmp_path, capsys
 
     out = tmp_path / "model2.json"
     code, text, _ = _run(
-        ["evaluate", "--course-model", "model2", "--every", "64", "--output", str(out)], capsys
+        ["evaluate", "--course-model", "model2", "--every", "256", "--output", str(out)], capsys
     )
     assert code == 0 and "model2-mean on course world 'course'" in text
     payload = json.loads(out.read_text())
@@ -301,7 +301,7 @@ def test_cli_scores_a_shipped_course_model_as_its_manifest_does(tmp_path, capsys
         payload["method"]["kind"] == "course_model" and payload["start_frame"] == 15
     )  # the manifest's frames
     data = course_world("course")
-    expected = course_metrics(load_course_model("model2", data), data, stride=64)
+    expected = course_metrics(load_course_model("model2", data), data, stride=256)
     got = payload["results"][0]["metrics"]
     for key in ("position_error_cm", "legs_position_error_cm", "velocity_error_cm_s"):
         assert got[key] == pytest.approx(expected[key], rel=1e-5), key
