@@ -22,7 +22,7 @@ checked whenever they are loaded (:func:`load_chains`):
 The same recipe runs the gradient-based samplers on the same target (``hmd course mcmc --sampler nuts hmc``):
 Pyro's NUTS and HMC (:func:`~hmdlib.inference.run_hmc`), :data:`HAMILTONIAN_SETTINGS` (4 chains from the same
 q draws, 400 warm-up + 1100 kept iterations), shipped as ``nuts_<input>`` / ``hmc_<input>`` with every
-iteration's statistics (gradient counts, energy, divergences), so that notebook 05 can compare the samplers
+iteration's statistics (gradient counts, energy, divergences), so that notebook 06 can compare the samplers
 by what each costs to reach R-hat < 1.01.
 """
 
