@@ -201,6 +201,164 @@ def test_cosine_schedule_decays_the_learning_rate_per_epoch():
         tiny(1, lr_schedule="step")
 
 
+# ---- continuing a finished run to more epochs (issue 14) -------------------------------------------------
+def _without_seconds(history):
+    return [{k: v for k, v in h.items() if k != "seconds"} for h in history]
+
+
+def _latest_weights(run_dir):
+    return torch.load(run_dir / CHECKPOINT_NAME, weights_only=True)["resume"]["model_state"]
+
+
+def test_continued_run_equals_the_run_trained_in_one_go(tmp_path):
+    """Constant lr: 2 epochs, then continued to 4, is the 4-epoch run bit for bit (best and latest weights,
+    history, Adam state through them), and its checkpoint is that run's: a plain call loads it."""
+    data = tiny_training_data()
+    short, long = tiny(1, max_epochs=2), tiny(1, max_epochs=4)
+    train(short, data, tmp_path / "run")
+    with pytest.raises(CheckpointError, match=r"max_epochs \(checkpoint 2, this config 4\).*continue_run"):
+        train(long, data, tmp_path / "run")  # without the flag: refused, as before, with the way out named
+    continued = train(long, data, tmp_path / "run", continue_run=True)
+    assert continued.continued and continued.resumed and continued.trained_epochs == 2
+    assert [h["epoch"] for h in continued.history] == [1, 2, 3, 4]
+    one_go = train(long, data, tmp_path / "one_go")
+    assert _without_seconds(continued.history) == _without_seconds(one_go.history)
+    assert torch.equal(params(continued.model), params(one_go.model))
+    a, b = _latest_weights(tmp_path / "run"), _latest_weights(tmp_path / "one_go")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    _, config, meta = load_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)
+    assert config == long and meta["finished"] and meta["config_hash"] == long.identity_hash()
+    assert meta["lr_segments"] == [{"start_epoch": 0, "max_epochs": 2}, {"start_epoch": 2, "max_epochs": 4}]
+    assert train(long, data, tmp_path / "run").loaded
+    assert train_or_load(long, data, tmp_path / "run").loaded
+
+
+def test_continuing_refuses_another_config_and_a_max_epochs_not_larger(tmp_path):
+    data = tiny_training_data()
+    config = tiny(1, max_epochs=2)
+    train(config, data, tmp_path)
+    with pytest.raises(CheckpointError, match=r"another run.*beta \(checkpoint 0\.01, this config 1\.0\)"):
+        train(config.replace(max_epochs=4, beta=1.0), data, tmp_path, continue_run=True)
+    with pytest.raises(CheckpointError, match="data manifest"):
+        train(
+            config.replace(max_epochs=4),
+            dataclasses.replace(data, manifest_hash="x"),
+            tmp_path,
+            continue_run=True,
+        )
+    for fewer in (1, 0):
+        with pytest.raises(ConfigError, match=f"trained 2 epochs.*needs max_epochs > 2, got {fewer}"):
+            train(config.replace(max_epochs=fewer), data, tmp_path, continue_run=True)
+    same = train(config, data, tmp_path, continue_run=True)  # the same max_epochs: the finished run, loaded
+    assert same.loaded and not same.continued and len(same.history) == 2
+    assert load_checkpoint(tmp_path / CHECKPOINT_NAME)[1] == config  # nothing was rewritten
+    with pytest.raises(ConfigError, match="needs resume=True"):
+        train(config.replace(max_epochs=4), data, tmp_path, resume=False, continue_run=True)
+
+
+def test_continuing_carries_the_early_stopping_state(tmp_path, monkeypatch):
+    """patience 2: 3 epochs (one without improvement), continued to 6, stops after epoch 4, as the 6-epoch run
+    does; continuing a run that stopped early adds no epoch."""
+    data = tiny_training_data()
+    losses = [5.0, 4.0, 6.0, 7.0, 3.0, 2.0]
+    calls = iter(losses + losses)
+
+    def fake_eval(model, windows, config, generator=None, **kw):
+        return {"loss": next(calls), "kl": 0.0, "position_error": 0.0, "angle_error": 0.0}
+
+    monkeypatch.setattr(loop_module, "evaluate_objective", fake_eval)
+    config = tiny(1, max_epochs=3, patience=2)
+    first = train(config, data, tmp_path)
+    assert not first.stopped_early and len(first.history) == 3
+    continued = train(config.replace(max_epochs=6), data, tmp_path, continue_run=True)
+    assert continued.stopped_early and [h["epoch"] for h in continued.history] == [1, 2, 3, 4]
+    assert continued.metrics["epoch"] == 2
+    one_go = train(config.replace(max_epochs=6), data)  # the next four losses: 5, 4, 6, 7 -> stops at 4
+    assert one_go.stopped_early and len(one_go.history) == 4
+    assert torch.equal(params(continued.model), params(one_go.model))
+    again = train(config.replace(max_epochs=10), data, tmp_path, continue_run=True)
+    assert again.loaded and again.stopped_early and len(again.history) == 4
+    assert load_checkpoint(tmp_path / CHECKPOINT_NAME)[1].max_epochs == 6
+
+
+def test_continuing_a_cosine_run_restarts_the_cosine_only_on_request(tmp_path):
+    """A 2-epoch cosine run (lr, lr/2) continued to 4 with cosine_restart trains epochs 3, 4 on a new cosine
+    (lr, lr/2), recorded in lr_segments; its hash is not the one-go 4-epoch run's, which it never passes for.
+    An interrupted continuation resumes on the new segment, bit for bit."""
+    data = tiny_training_data()
+    config = tiny(1, max_epochs=2, lr=1e-3, lr_schedule="cosine")
+    long = config.replace(max_epochs=4)
+    train(config, data, tmp_path / "run")
+    with pytest.raises(ConfigError, match="cosine.*cosine_restart=True"):
+        train(long, data, tmp_path / "run", continue_run=True)
+    continued = train(long, data, tmp_path / "run", continue_run=True, cosine_restart=True)
+    assert [h["lr"] for h in continued.history] == pytest.approx([1e-3, 5e-4, 1e-3, 5e-4])
+    assert [long.learning_rate(e, 2) for e in (2, 3)] == pytest.approx([1e-3, 5e-4])
+    assert [long.learning_rate(e) for e in (2, 3)] == pytest.approx([5e-4, 1.464e-4], rel=1e-3)
+    meta = load_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)[2]
+    assert meta["lr_segments"] == [{"start_epoch": 0, "max_epochs": 2}, {"start_epoch": 2, "max_epochs": 4}]
+    assert meta["config_hash"] != long.identity_hash()
+    assert meta["config_hash"] == long.identity_hash(meta["lr_segments"])
+    with pytest.raises(CheckpointError, match="restarted cosine.*continue_run=True"):
+        train(long, data, tmp_path / "run")  # a plain call: not the one-go cosine run
+    assert train(long, data, tmp_path / "run", continue_run=True).loaded
+
+    def interrupt(epoch, entry):
+        if epoch == 3:
+            raise KeyboardInterrupt
+
+    train(config, data, tmp_path / "cut")
+    with pytest.raises(KeyboardInterrupt):
+        train(long, data, tmp_path / "cut", callbacks=[interrupt], continue_run=True, cosine_restart=True)
+    resumed = train(long, data, tmp_path / "cut", continue_run=True)
+    assert resumed.resumed and not resumed.continued and resumed.trained_epochs == 1
+    assert _without_seconds(resumed.history) == _without_seconds(continued.history)
+    assert torch.equal(params(resumed.model), params(continued.model))
+
+
+def test_continuing_an_interrupted_run(tmp_path):
+    """An interrupted run: continue_run with its own max_epochs is the ordinary resume; with a larger one
+    (constant lr) it is the run trained in one go to that many epochs."""
+    data = tiny_training_data()
+    config = tiny(1, max_epochs=2)
+
+    def interrupt(epoch, entry):
+        raise KeyboardInterrupt
+
+    for name in ("a", "b"):
+        with pytest.raises(KeyboardInterrupt):
+            train(config, data, tmp_path / name, callbacks=[interrupt])
+    resumed = train(config, data, tmp_path / "a", continue_run=True)
+    assert resumed.resumed and not resumed.continued and resumed.trained_epochs == 1
+    assert torch.equal(params(resumed.model), params(train(config, data).model))
+    longer = train(config.replace(max_epochs=3), data, tmp_path / "b", continue_run=True)
+    assert longer.continued and [h["epoch"] for h in longer.history] == [1, 2, 3]
+    assert torch.equal(params(longer.model), params(train(config.replace(max_epochs=3), data).model))
+
+
+def test_cli_train_continue(tmp_path, monkeypatch, capsys):
+    import hmdlib.cli.train as cli_train
+
+    monkeypatch.setattr(
+        cli_train, "prepare_data", lambda config, cache_dir=None, progress=False: tiny_training_data()
+    )
+    base = ["train", *[f"--set={k}={json.dumps(v)}" for k, v in TINY.items()], "--run-dir", str(tmp_path)]
+    assert hmd_main([*base, "--set", "max_epochs=1"]) == 0
+    capsys.readouterr()
+    assert hmd_main([*base, "--set", "max_epochs=2"]) == 2
+    assert "continue_run=True (hmd train --continue)" in capsys.readouterr().err
+    assert hmd_main([*base, "--continue", "--set", "max_epochs=2"]) == 0
+    out = capsys.readouterr().out
+    assert "epoch    2" in out and "epoch    1" not in out and "continued to epoch 2" in out
+    assert len(load_checkpoint(tmp_path / CHECKPOINT_NAME)[2]["history"]) == 2
+    assert hmd_main([*base, "--continue", "--set", "max_epochs=1"]) == 2
+    assert "needs max_epochs > 2" in capsys.readouterr().err
+    assert hmd_main([*base, "--cosine-restart", "--set", "max_epochs=3"]) == 2
+    assert "only applies with --continue" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        hmd_main([*base, "--continue", "--restart"])
+
+
 def test_same_seed_same_result_without_run_dir():
     data = tiny_training_data()
     a, b = (train(tiny(1, max_epochs=1), data) for _ in range(2))

@@ -4,6 +4,14 @@
 
 Writes ``<run-dir>/checkpoint.pt`` after every epoch and continues an interrupted run of the same config
 and data. Prints a one-line summary per epoch and the final validation metrics.
+
+Training a finished run on for more epochs (the other fields as before):
+
+    hmd train --config configs/model1.toml --continue --set max_epochs=200
+
+keeps its epochs and history and trains the epochs up to the new max_epochs. A cosine lr_schedule also needs
+--cosine-restart: the new epochs follow a fresh cosine from lr (the epochs already trained followed the
+cosine of the old max_epochs; the checkpoint records both). A run that stopped early stays stopped.
 """
 
 from __future__ import annotations
@@ -27,7 +35,19 @@ def add_parser(subparsers) -> None:
         "--run-dir", type=Path, default=None, help="where the checkpoint goes (default: runs/<name>)"
     )
     add_cache_dir_option(p)
-    p.add_argument("--restart", action="store_true", help="ignore and overwrite an existing checkpoint")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--restart", action="store_true", help="ignore and overwrite an existing checkpoint")
+    again.add_argument(
+        "--continue",
+        dest="continue_run",
+        action="store_true",
+        help="train the run in the run dir on to a larger max_epochs (--set max_epochs=N), keeping its epochs",
+    )
+    p.add_argument(
+        "--cosine-restart",
+        action="store_true",
+        help="with --continue on a cosine lr_schedule: the new epochs follow a new cosine from lr",
+    )
     p.add_argument("--progress", action="store_true", help="show tqdm progress bars on stderr")
     p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
     p.set_defaults(func=run)
@@ -64,12 +84,26 @@ def run(args: argparse.Namespace) -> int:
             flush=True,
         )
 
-    result = train(config, data, run_dir, progress=args.progress, resume=not args.restart, callbacks=[report])
-    how = (
-        "loaded (already finished)"
-        if result.loaded
-        else ("resumed and finished" if result.resumed else "finished")
+    if args.cosine_restart and not args.continue_run:
+        raise ConfigError("--cosine-restart only applies with --continue")
+    result = train(
+        config,
+        data,
+        run_dir,
+        progress=args.progress,
+        resume=not args.restart,
+        callbacks=[report],
+        continue_run=args.continue_run,
+        cosine_restart=args.cosine_restart,
     )
+    if result.loaded:
+        how = "loaded (already finished)"
+        if result.stopped_early and args.continue_run and len(result.history) < config.max_epochs:
+            how = f"loaded (stopped early at epoch {len(result.history)}: continuing adds no epoch)"
+    elif result.continued:
+        how = f"continued to epoch {len(result.history)}"
+    else:
+        how = "resumed and finished" if result.resumed else "finished"
     scalars = {k: round(v, 5) for k, v in result.metrics.items() if isinstance(v, float)}
     print(f"{config.name}: {how}; checkpoint {result.checkpoint_path}", file=sys.stdout)
     print(json.dumps(scalars, indent=2))

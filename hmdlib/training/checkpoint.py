@@ -5,6 +5,14 @@ The file format, writing and reading it, and the frozen parts one run loads from
 in :mod:`hmdlib.checkpoint_io`, below the models and the training layer, and are re-exported here. This
 module adds what needs both: :func:`load_checkpoint` (the model of a checkpoint) and :func:`code_version`.
 Every checkpoint file is sealed with the SHA-256 of its bytes and checked on reading (:mod:`hmdlib.sealed_file`).
+
+Besides the entries :mod:`hmdlib.checkpoint_io` lists, a checkpoint written by :func:`hmdlib.training.train`
+holds ``lr_segments``: the learning-rate schedule its epochs followed, one ``{"start_epoch": s,
+"max_epochs": E}`` per segment (a run trained in one go has the one segment ``{0, max_epochs}``; each
+continuation to a larger ``max_epochs`` appends one starting at the epochs already trained). Under a cosine
+schedule an epoch e (1-based) after s trained at ``lr (1 + cos(pi (e - 1 - s) / (E - s))) / 2``; each history
+entry's ``lr`` is the rate it used. A checkpoint without the entry (written before it existed) trained in one
+go. ``load_checkpoint``'s metadata carries it.
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ from hmdlib.training.config import RunConfig
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "checkpoint_config",
     "code_version",
     "file_sha256",
     "save_checkpoint",

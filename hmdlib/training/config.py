@@ -149,8 +149,9 @@ class RunConfig:
     Optimisation: ``lr``, ``batch_size``, ``max_epochs``, ``patience`` (epochs without a better validation
     loss before stopping; 0 disables early stopping), ``weight_decay``, ``grad_clip_norm`` (0 = off),
     ``lr_schedule``: ``"constant"`` or ``"cosine"`` (epoch e of E trains at
-    ``lr (1 + cos(pi e / E)) / 2``, from ``lr`` down towards 0 at ``max_epochs``; :func:`learning_rate`),
-    ``seed``.
+    ``lr (1 + cos(pi e / E)) / 2``, from ``lr`` down towards 0 at ``max_epochs``; :func:`learning_rate`; a
+    run continued to a larger ``max_epochs`` restarts the cosine only on request, see
+    :func:`hmdlib.training.train`), ``seed``.
 
     Lost trackers (ours; docs/headset.md, "Lost trackers"): ``input_mask``, the encoder reads a per-frame
     validity mask of head and hands (settings 1-4; :mod:`hmdlib.models.input_mask`); training then drops
@@ -352,24 +353,58 @@ class RunConfig:
         """``dataclasses.replace`` with validation."""
         return self.with_overrides(changes, origin="RunConfig.replace")
 
-    def learning_rate(self, epoch: int) -> float:
-        """The learning rate of (0-based) ``epoch`` under ``lr_schedule``: stateless, so a resumed run agrees."""
-        if self.lr_schedule == "constant" or self.max_epochs == 0:
-            return self.lr
-        return self.lr * 0.5 * (1.0 + math.cos(math.pi * epoch / self.max_epochs))
+    def learning_rate(self, epoch: int, segment_start: int = 0) -> float:
+        """The learning rate of (0-based) ``epoch`` under ``lr_schedule``: stateless, so a resumed run agrees.
 
-    def identity_hash(self) -> str:
-        """SHA-256 of the fields that define what is computed (all but :data:`RUNTIME_FIELDS`, and
-        :data:`ELBO_ONLY_FIELDS` under another objective, so that a beta sweep of such runs is one run)."""
+        ``segment_start``: the first epoch of the cosine segment that ``epoch`` belongs to (0 for a run trained
+        in one go). A run continued to a larger ``max_epochs`` with ``cosine_restart``
+        (:func:`hmdlib.training.train`) trains its new epochs on a fresh cosine from ``lr`` at epoch
+        ``segment_start`` down towards 0 at ``max_epochs``: ``lr (1 + cos(pi (e - s) / (E - s))) / 2``.
+        """
+        if self.lr_schedule == "constant" or self.max_epochs <= segment_start:
+            return self.lr
+        span = self.max_epochs - segment_start
+        return self.lr * 0.5 * (1.0 + math.cos(math.pi * (epoch - segment_start) / span))
+
+    def identity_values(self, ignore: tuple[str, ...] = ()) -> dict[str, Any]:
+        """The fields :meth:`identity_hash` hashes (all but :data:`RUNTIME_FIELDS`, :data:`ELBO_ONLY_FIELDS`
+        under another objective, and :data:`ADDED_FIELDS` at their defaults), less ``ignore``."""
         unused = ELBO_ONLY_FIELDS if self.objective != "elbo" else ()
-        values = {
+        return {
             k: v
             for k, v in self.to_dict().items()
             if k not in RUNTIME_FIELDS
             and k not in unused
+            and k not in ignore
             and not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])
         }
+
+    def identity_differences(self, other: RunConfig, ignore: tuple[str, ...] = ()) -> list[str]:
+        """The names of the fields (of :meth:`identity_values`, less ``ignore``) in which ``other`` computes
+        something else than this config, sorted; empty when the two are the same run."""
+        ours, theirs = self.identity_values(ignore), other.identity_values(ignore)
+        return sorted(k for k in set(ours) | set(theirs) if ours.get(k, _ABSENT) != theirs.get(k, _ABSENT))
+
+    def identity_hash(self, lr_segments: list[dict[str, int]] | None = None) -> str:
+        """SHA-256 of the fields that define what is computed (all but :data:`RUNTIME_FIELDS`, and
+        :data:`ELBO_ONLY_FIELDS` under another objective, so that a beta sweep of such runs is one run).
+
+        ``max_epochs`` is part of it: a 20-epoch and a 40-epoch run are different runs (a cache entry, a sweep
+        row). ``lr_segments``: the learning-rate segments a checkpoint records (:func:`hmdlib.training.train`,
+        continuing a run). A cosine run continued with a restarted cosine did not train on this config's one
+        cosine over ``max_epochs``, so its segments enter the hash and the run is never taken for a run trained
+        in one go; under a constant schedule, and for the one segment of a run trained in one go, they leave the
+        hash unchanged (a continued constant-lr run computes what the one-go run computes).
+        """
+        values = self.identity_values()
+        if lr_segments is not None and self.lr_schedule != "constant":
+            segments = [[int(s["start_epoch"]), int(s["max_epochs"])] for s in lr_segments]
+            if segments != [[0, self.max_epochs]]:
+                values["lr_segments"] = segments
         return hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()
+
+
+_ABSENT = object()
 
 
 def _field_kind(f: dataclasses.Field) -> type:

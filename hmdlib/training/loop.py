@@ -7,6 +7,15 @@ seeded with ``seed + 2``, and validation uses a fresh generator seeded with ``se
 are CPU generators, also for a run on a GPU: it draws the same noise, and its checkpoint resumes on either.
 An interrupted run, resumed from its checkpoint, reproduces the uninterrupted run exactly (on the same
 device and torch build): the checkpoint stores the latest weights, the optimiser and both generators.
+
+Continuing a run: ``train(config, data, run_dir, continue_run=True)`` with a larger ``config.max_epochs``
+keeps the epochs the checkpoint in ``run_dir`` has trained (weights, history, Adam state, generators,
+early-stopping counter) and trains the ones up to the new ``max_epochs``. Under a constant learning rate the
+result is the run trained in one go to that many epochs, bit for bit. A cosine schedule is defined over
+``max_epochs``, so the epochs already trained followed another cosine than the longer config's: continuing
+one needs ``cosine_restart=True``, and then trains the new epochs on a fresh cosine from ``lr``
+(a warm restart); the checkpoint's ``lr_segments`` record which cosine each epoch followed, and the
+history's ``lr`` the learning rate of each epoch (:func:`train`).
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ from hmdlib.objective.elbo import elbo_terms, iwae_bound
 from hmdlib.objective.posterior_matching import posterior_matching_terms
 from hmdlib.training.checkpoint import (
     CHECKPOINT_FORMAT,
+    checkpoint_config,
     code_version,
     file_sha256,
     load_checkpoint,
@@ -67,6 +77,8 @@ class TrainResult:
     loaded: bool = False
     stopped_early: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
+    continued: bool = False
+    """True when this call continued a run to a larger ``max_epochs`` (``train(..., continue_run=True)``)."""
 
 
 def resolve_device(name: str = "auto") -> torch.device:
@@ -216,6 +228,20 @@ def _clone_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
 
 
+def _stored_lr_segments(payload: dict[str, Any]) -> list[dict[str, int]]:
+    """The checkpoint's ``lr_segments``; a checkpoint written before they existed trained in one go."""
+    if "lr_segments" in payload:
+        return [dict(s) for s in payload["lr_segments"]]
+    return [{"start_epoch": 0, "max_epochs": int(payload["config"].get("max_epochs", 0))}]
+
+
+def _field_values(names: Sequence[str], stored: RunConfig, config: RunConfig) -> str:
+    return ", ".join(
+        f"{name} (checkpoint {getattr(stored, name)!r}, this config {getattr(config, name)!r})"
+        for name in names
+    )
+
+
 def train(
     config: RunConfig,
     data,
@@ -223,6 +249,8 @@ def train(
     progress: bool = False,
     resume: bool = True,
     callbacks: Sequence[EpochCallback] = (),
+    continue_run: bool = False,
+    cosine_restart: bool = False,
 ) -> TrainResult:
     """Train the model of ``config`` on ``data`` (a ``PreparedData``: ``train``, ``validation`` windows and a
     ``manifest_hash``).
@@ -234,8 +262,36 @@ def train(
     existing one of the same config and data is continued (a finished one is only loaded). ``callbacks``
     are called as ``cb(epoch, history_entry)`` after each epoch's checkpoint.
 
-    Raises CheckpointError when ``run_dir`` holds a checkpoint of another config or data and ``resume``.
+    ``continue_run=True`` continues the run in ``run_dir`` (finished or interrupted) to this config's
+    ``max_epochs``, which is then the only field that may differ from the checkpoint's config (any other
+    field that changes what is computed, the data or the frozen decoder is a CheckpointError naming it).
+    Epochs 1..n of the checkpoint, their history and best weights are kept; training goes on from the latest
+    weights with the stored Adam state, generators and early-stopping counter, for epochs n+1..max_epochs.
+
+    * constant ``lr_schedule``: the result is that of the run trained in one go to ``max_epochs``, bit for
+      bit (on the same device and torch build), and the checkpoint's config hash is that run's;
+    * cosine ``lr_schedule``: the epochs already trained followed the cosine of the checkpoint's
+      ``max_epochs``, not of this one, so no continuation reproduces this config's schedule. Continuing
+      needs ``cosine_restart=True`` (a ConfigError otherwise) and then trains epochs n+1..N on a new cosine
+      segment from ``lr`` down towards 0 at N (a warm restart, :meth:`RunConfig.learning_rate` with
+      ``segment_start = n``). The checkpoint records the segments (``lr_segments``: one
+      ``{"start_epoch": s, "max_epochs": E}`` per segment, epoch e > s following ``lr (1 + cos(pi (e - 1 - s)
+      / (E - s))) / 2`` up to the next segment's start) and each history entry its ``lr``; its config hash
+      includes the segments (:meth:`RunConfig.identity_hash`), so a plain ``train`` or ``train_or_load``
+      of the same config never takes it for a run trained in one go (train refuses it, train_or_load
+      retrains). Resuming or loading such a run needs ``continue_run=True`` again (but no new flag).
+    * ``max_epochs`` not larger than the n epochs trained: a ConfigError (a shorter run is another run:
+      train it in another ``run_dir`` or with ``resume=False``). The same ``max_epochs`` as the checkpoint's is
+      the ordinary resume (or load, when finished).
+    * a run that stopped early stays stopped (the early-stopping counter carries over): it is loaded,
+      unchanged (``loaded=True``, ``stopped_early=True``; its checkpoint keeps its own config).
+    * no checkpoint in ``run_dir`` (or no ``run_dir``): trains from epoch 1, as without the flag.
+
+    Raises CheckpointError when ``run_dir`` holds a checkpoint of another config or data and ``resume``
+    (the message names the fields that differ).
     """
+    if continue_run and not resume:
+        raise ConfigError("continue_run=True continues the checkpoint in run_dir: it needs resume=True")
     device = resolve_device(config.device)
     manifest_hash = str(data.manifest_hash)
     decoder_sha = _decoder_sha(config)
@@ -262,23 +318,70 @@ def train(
     best_state, best_metrics = _clone_state(model), {}
     resumed = False
 
+    lr_segments = [{"start_epoch": 0, "max_epochs": config.max_epochs}]
+    continued = False
     if path is not None and resume and path.exists():
         payload = read_checkpoint(path)
+        stored_segments = _stored_lr_segments(payload)
         mismatch = [
             name
             for name, ours, theirs in (
-                ("config", config.identity_hash(), payload["config_hash"]),
                 ("data manifest", manifest_hash, payload["manifest_hash"]),
                 ("decoder checkpoint", decoder_sha, payload.get("decoder_checkpoint_sha256", "")),
             )
             if ours != theirs
         ]
-        if mismatch:
+        # a run continued with a restarted cosine is the same run only for a call that continues too
+        same_config = payload["config_hash"] == (
+            config.identity_hash(stored_segments) if continue_run else config.identity_hash()
+        )
+        stored = None if same_config else checkpoint_config(payload, path, RunConfig)
+        fields = [] if same_config else config.identity_differences(stored)
+        only_epochs = fields == ["max_epochs"]
+        if mismatch or not same_config and not (continue_run and only_epochs):
+            if not same_config:
+                described = _field_values(fields, stored, config) if fields else "its config hash"
+                mismatch.insert(0, f"config: {described}")
+            hint = "use another run_dir, resume=False to overwrite it, or train_or_load"
+            if only_epochs and not mismatch[1:]:
+                hint = (
+                    "to train it on to this max_epochs pass continue_run=True (hmd train --continue); "
+                    "otherwise " + hint
+                )
+            elif not fields and not continue_run and len(stored_segments) > 1:
+                hint = (
+                    "it is a continued run with a restarted cosine (lr_segments "
+                    f"{stored_segments}); pass continue_run=True to resume or load it; otherwise " + hint
+                )
             raise CheckpointError(
-                f"checkpoint {path} belongs to another run (different {', '.join(mismatch)}); "
-                "use another run_dir, resume=False to overwrite it, or train_or_load"
+                f"checkpoint {path} belongs to another run (different {'; '.join(mismatch)}); {hint}"
             )
-        if payload["finished"]:
+        state = payload["resume"]
+        if not same_config:  # continue_run, and only max_epochs differs
+            done = int(state["epoch"])
+            if config.max_epochs <= done:
+                raise ConfigError(
+                    f"checkpoint {path} has trained {done} epochs (max_epochs {stored.max_epochs}): continuing "
+                    f"needs max_epochs > {done}, got {config.max_epochs}; a shorter run is another run (train "
+                    "it in another run_dir, or with resume=False / hmd train --restart)"
+                )
+            if payload["finished"] and payload.get("stopped_early", False):
+                model, _, meta = load_checkpoint(path, device)  # its patience ran out: it stays stopped
+                return TrainResult(
+                    model, config, meta["history"], meta["metrics"], path, 0, False, True, True
+                )
+            if config.lr_schedule == "cosine" and not cosine_restart:
+                raise ConfigError(
+                    f"checkpoint {path} trained {done} epochs on a cosine schedule over max_epochs "
+                    f"{stored.max_epochs}; max_epochs {config.max_epochs} defines another cosine, which those "
+                    "epochs did not follow. Pass cosine_restart=True (hmd train --cosine-restart) to train "
+                    f"epochs {done + 1}..{config.max_epochs} on a new cosine from lr = {config.lr} (recorded "
+                    "in the checkpoint's lr_segments), or train the longer run from scratch (resume=False)"
+                )
+            stored_segments.append({"start_epoch": done, "max_epochs": config.max_epochs})
+            continued = True
+        lr_segments = stored_segments
+        if payload["finished"] and not continued:
             model, _, meta = load_checkpoint(path, device)
             return TrainResult(
                 model,
@@ -291,7 +394,6 @@ def train(
                 True,
                 bool(meta.get("stopped_early", False)),
             )
-        state = payload["resume"]
         model.load_state_dict(state["model_state"], strict=True)
         optimizer.load_state_dict(state["optimizer"])
         shuffle_gen.set_state(state["shuffle_rng"])
@@ -299,6 +401,7 @@ def train(
         start_epoch, best_loss, bad_epochs = state["epoch"], state["best_loss"], state["bad_epochs"]
         best_state, best_metrics, history = payload["model_state"], payload["metrics"], payload["history"]
         resumed = True
+    segment_start = lr_segments[-1]["start_epoch"]
 
     def validate() -> dict[str, Any]:  # common random numbers: the same generator seed every epoch
         return evaluate_objective(
@@ -328,6 +431,7 @@ def train(
                 epoch=epoch,
                 best_loss=best_loss,
                 bad_epochs=bad_epochs,
+                lr_segments=lr_segments,
             ),
         )
 
@@ -343,7 +447,7 @@ def train(
     for epoch in epochs:
         t0 = time.perf_counter()
         for group in optimizer.param_groups:
-            group["lr"] = config.learning_rate(epoch)
+            group["lr"] = config.learning_rate(epoch, segment_start)
         model.train()
         sums = {k: 0.0 for k in SCALAR_TERMS}
         n_batches = 0
@@ -385,7 +489,7 @@ def train(
             "epoch": epoch + 1,
             **_scalars(train_terms, "train_"),
             **_scalars(val_terms, "val_"),
-            "lr": config.learning_rate(epoch),
+            "lr": config.learning_rate(epoch, segment_start),
             "seconds": time.perf_counter() - t0,
         }
         history.append(entry)
@@ -416,7 +520,18 @@ def train(
             checkpoint(True, False, 0)
     model.load_state_dict(best_state, strict=True)
     model.eval()
-    return TrainResult(model, config, history, best_metrics, path, trained, resumed, False, stopped_early)
+    return TrainResult(
+        model,
+        config,
+        history,
+        best_metrics,
+        path,
+        trained,
+        resumed,
+        False,
+        stopped_early,
+        continued=continued,
+    )
 
 
 def _payload(
@@ -436,11 +551,13 @@ def _payload(
     epoch,
     best_loss,
     bad_epochs,
+    lr_segments,
 ) -> dict[str, Any]:
     return {
         "format": CHECKPOINT_FORMAT,
         "config": config.to_dict(),
-        "config_hash": config.identity_hash(),
+        "config_hash": config.identity_hash(lr_segments),
+        "lr_segments": copy.deepcopy(lr_segments),
         "manifest_hash": manifest_hash,
         "decoder_checkpoint_sha256": decoder_sha,
         "seed": config.seed,
@@ -466,7 +583,9 @@ def train_or_load(config: RunConfig, data, run_dir: str | Path, progress: bool =
     """Load ``run_dir/checkpoint.pt`` when it is a finished run of this config and data; otherwise train
     (continuing an unfinished run of the same config and data, replacing a run of another one).
 
-    Meant for notebooks: the first execution trains, the next ones load in a second.
+    Meant for notebooks: the first execution trains, the next ones load in a second. A run of another
+    ``max_epochs`` is another run here, and so is a cosine run continued with ``cosine_restart`` (it is
+    replaced); to train a finished run on for more epochs use ``train(..., continue_run=True)``.
     """
     path = Path(run_dir) / CHECKPOINT_NAME
     if path.exists():
