@@ -59,7 +59,7 @@ run_notebooks() {
     mkdir -p build/notebooks
     local jobs=${NOTEBOOK_JOBS:-$(nproc 2>/dev/null || echo 1)}
     [ "$jobs" -gt 2 ] && jobs=2
-    local order=(notebooks/05_*.ipynb notebooks/03_*.ipynb notebooks/04_*.ipynb notebooks/06_*.ipynb notebooks/01_*.ipynb notebooks/02_*.ipynb)
+    local order=(notebooks/05_*.ipynb notebooks/03_*.ipynb notebooks/04_*.ipynb notebooks/06_*.ipynb notebooks/07_*.ipynb notebooks/01_*.ipynb notebooks/02_*.ipynb)
     local nb all=()
     for nb in notebooks/[0-9][0-9]_*.ipynb; do
         [ -e "$nb" ] || { echo "no notebooks found in notebooks/" >&2; exit 1; }

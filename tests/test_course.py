@@ -19,7 +19,7 @@ from hmdlib.course import (
     shipped_names,
     world_fingerprint,
 )
-from hmdlib.course.recipe import WORLDS, CourseRun, _export
+from hmdlib.course.recipe import WORLDS, CourseRun, _export, package_runs
 from hmdlib.course.shipped import CHECK_STRIDE, course_metrics, half_precision
 from hmdlib.data import prepare_synthetic
 from hmdlib.errors import ConfigError
@@ -125,7 +125,7 @@ def test_the_world_is_matched_with_a_tolerance_never_bit_for_bit(tiny):
 
 # ---- every shipped model -------------------------------------------------------------------------------------
 def test_every_run_of_the_recipe_is_shipped_within_the_size_budget():
-    assert SHIPPED == list(course_runs()), f"missing: {sorted(set(course_runs()) - set(SHIPPED))}"
+    assert SHIPPED == package_runs(), f"missing: {sorted(set(package_runs()) - set(SHIPPED))}"
     total = sum(p.stat().st_size for p in WEIGHTS_DIR.glob("*.pt"))
     assert total <= 25 * 2**20, f"shipped weights are {total / 2**20:.1f} MB, over the 25 MB budget"
 
@@ -166,8 +166,12 @@ def test_the_recipe_at_a_reduced_budget_gives_models_of_the_same_kind(tmp_path):
 
     out = tmp_path / "weights"
     names = train_course(out_dir=out, cache_dir=tmp_path, max_epochs=1, world_minutes=3.0)
-    assert names == list(course_runs()) == shipped_names(out)
-    data = {w: prepare_synthetic(**{**WORLDS[w], "minutes": 3.0}, cache_dir=tmp_path) for w in WORLDS}
+    assert names == package_runs() == shipped_names(out)
+    data = {
+        w: prepare_synthetic(**{**WORLDS[w], "minutes": 3.0}, cache_dir=tmp_path)
+        for w in WORLDS
+        if "sources" not in WORLDS[w]
+    }
     for name in names:
         shipped, rehearsed = read_manifest(name), read_manifest(name, out)
         assert rehearsed["kind"] == shipped["kind"] and rehearsed["epochs"] == 1
@@ -214,7 +218,9 @@ def test_the_course_command_lists_and_checks_the_shipped_models(capsys):
 
     assert main(["course", "list"]) == 0
     listed = capsys.readouterr().out.splitlines()
-    assert [line.split()[0] for line in listed] == SHIPPED
+    real = [line.split()[0] for line in listed if "real_sample/models" in line]
+    assert [line.split()[0] for line in listed if "real_sample" not in line] == SHIPPED
+    assert real == [n for n in course_runs() if n.startswith("real_")]
     assert main(["course", "check", "model2"]) == 0
     assert "model2: metrics reproduced" in capsys.readouterr().out
     assert main(["course", "check", "no_such_run"]) == 2  # a clear error, not a traceback

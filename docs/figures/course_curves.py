@@ -1,6 +1,8 @@
 """The shipped course models' validation curves and test metrics, from their manifests (no training):
 
-.venv/bin/python docs/figures/course_curves.py     # writes docs/figures/course_curves.png, prints the table
+.venv/bin/python docs/figures/course_curves.py     # writes docs/figures/course_curves.png, prints the tables
+
+The second table: the real-motion runs in real_sample/models (notebook 07), scored on the Bandai test clips.
 """
 
 import os
@@ -10,7 +12,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from hmdlib.course import read_manifest, shipped_names  # noqa: E402
+from hmdlib.course import REAL_SAMPLE_DIR, course_runs, read_manifest, real_models_dir, shipped_names  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(__file__), "course_curves.png")
 
@@ -40,12 +42,21 @@ def main() -> None:
     print("| run | world | epochs | wall time (min) | MPJPE (cm) | legs (cm) | head + hands (cm) |")
     print("|---|---|---|---|---|---|---|")
     for name in names:
-        m = read_manifest(name)
-        t = m["test_metrics"]
-        print(
-            f"| {name} | {m['world']['name']} | {m['epochs']} | {m['wall_time_s'] / 60:.0f} | "
-            f"{t['position_error_cm']:.2f} | {t['legs_position_error_cm']:.2f} | {t['head_hands_position_error_cm']:.2f} |"
-        )
+        print_row(name, read_manifest(name))
+    if REAL_SAMPLE_DIR.is_dir():
+        print("\n| run | world | epochs | wall time (min) | MPJPE (cm) | legs (cm) | head + hands (cm) |")
+        print("|---|---|---|---|---|---|---|")
+        for name, run in course_runs().items():
+            if run.real:
+                print_row(name, read_manifest(name, real_models_dir()))
+
+
+def print_row(name: str, m: dict) -> None:
+    t = m["test_metrics"]
+    print(
+        f"| {name} | {m['world']['name']} | {m['epochs']} | {m['wall_time_s'] / 60:.0f} | "
+        f"{t['position_error_cm']:.2f} | {t['legs_position_error_cm']:.2f} | {t['head_hands_position_error_cm']:.2f} |"
+    )
 
 
 if __name__ == "__main__":

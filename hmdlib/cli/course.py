@@ -1,6 +1,6 @@
 """``hmd course``: the course's shipped models.
 
-    hmd course list                          # every shipped run: world, epochs, test metrics
+    hmd course list                          # every shipped run: world, epochs, test metrics (and real_sample's)
     hmd course train [NAME ...] [--out DIR]  # the committed recipe: train (resumable) and export
     hmd course export [NAME ...]             # export finished training runs again (no training)
     hmd course check [NAME ...] [--full]     # reload each shipped model and recompute its metrics
@@ -8,7 +8,8 @@
                                              # notebook 05's converged MCMC chains on the shipped models
 
 ``train`` trains into ``<cache>/course-train/<name>`` (an interrupted run continues where it stopped) and
-exports to ``hmdlib/course/weights`` (or ``--out``). Runs that freeze model 0's decoder are ordered after
+exports to ``hmdlib/course/weights`` (or ``--out``); the ``real_*`` runs (notebook 07), trained on the Bandai data
+of ``../shared/data`` only when named, export to the repository's ``real_sample/models``. Runs that freeze model 0's decoder are ordered after
 model 0; started separately, they need model 0's training checkpoint in the cache.
 """
 
@@ -117,13 +118,16 @@ def run_check(args) -> int:
 
 
 def run_list(args) -> int:
-    from hmdlib.course import read_manifest, shipped_names
+    from hmdlib.course import course_runs, read_manifest, real_models_dir, shipped_names
 
-    for name in shipped_names():
-        m = read_manifest(name)
+    real = real_models_dir()
+    present = [n for n, r in course_runs().items() if r.real and (real / f"{n}.json").is_file()]
+    for name, folder in [(n, None) for n in shipped_names()] + [(n, real) for n in present]:
+        m = read_manifest(name, folder)
         t = m["test_metrics"]
         print(
             f"{name:28s} {m['world']['name']:6s} {m['epochs']:3d} epochs  MPJPE {t['position_error_cm']:.2f} cm  "
             f"legs {t['legs_position_error_cm']:.2f} cm  head+hands {t['head_hands_position_error_cm']:.2f} cm"
+            + ("  (real_sample/models, CC BY-NC 4.0)" if folder else "")
         )
     return 0

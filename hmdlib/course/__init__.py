@@ -3,7 +3,8 @@
 :mod:`hmdlib.course.recipe` says what is trained and how (``hmd course train``);
 :mod:`hmdlib.course.shipped` is the file format, verified on every load; :mod:`hmdlib.course.chains` the
 converged MCMC chains of notebooks 05 and 06 (``hmd course mcmc``: emcee, NUTS, HMC), shipped and verified the
-same way.
+same way; :mod:`hmdlib.course.real_sample` the real clips and the models trained on real motion (notebook 07),
+which live in the repository's ``real_sample/`` under the data's licences, not in the package.
 """
 
 from hmdlib.course.chains import (
@@ -23,16 +24,20 @@ from hmdlib.course.loading import (
     load_course_model,
     shipped_names,
 )
+from hmdlib.course.real_sample import REAL_SETS, RealSample, load_real_sample
 from hmdlib.course.recipe import (
     BETAS,
     BETAS_BEYOND,
     CONFIG_DIR,
     MLP_OPTIONS,
+    REAL_MLP_OPTIONS,
+    REAL_SAMPLE_DIR,
     WORLDS,
     CourseRun,
     course_runs,
     course_world,
     export_course,
+    real_models_dir,
     train_course,
 )
 from hmdlib.course.shipped import (
@@ -52,6 +57,10 @@ __all__ = [
     "MCMC_INPUTS",
     "MCMC_SETTINGS",
     "MLP_OPTIONS",
+    "REAL_MLP_OPTIONS",
+    "REAL_SAMPLE_DIR",
+    "REAL_SETS",
+    "RealSample",
     "SAMPLERS",
     "WEIGHTS_DIR",
     "WORLDS",
@@ -64,6 +73,8 @@ __all__ = [
     "course_metrics",
     "load_chains",
     "load_course",
+    "load_real_sample",
+    "real_models_dir",
     "log_target_mismatch",
     "mcmc_inputs",
     "load_course_model",

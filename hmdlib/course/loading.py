@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from hmdlib.course.recipe import WORLDS, course_runs, course_world
+from hmdlib.course.recipe import WORLDS, course_runs, course_world, real_models_dir
 from hmdlib.course.shipped import (
     CHECK_STRIDE,
     CourseModelError,
@@ -52,17 +52,25 @@ def shipped_names(folder: str | Path | None = None) -> list[str]:
     return [n for n in course_runs() if n in present]
 
 
+def _folder_of(name: str, folder: str | Path | None) -> str | Path | None:
+    run = course_runs().get(name)
+    return real_models_dir() if folder is None and run is not None and run.real else folder
+
+
 def load_course_model(name: str, data=None, folder: str | Path | None = None):
-    """The shipped model ``name`` in eval mode: an ``HmdVAE``, or for ``"mlp16"`` a fitted baseline.
+    """The shipped model ``name`` in eval mode: an ``HmdVAE``, or for a baseline run (``"mlp16"``,
+    ``"real_mean"``, ...) a fitted baseline. folder: where its files are (default: the package's weights; for
+    the ``real_*`` runs :func:`~hmdlib.course.recipe.real_models_dir`).
 
     data: the world to use it with (a ``PreparedData``); when given it must match the model's world
     (:func:`~hmdlib.course.shipped.check_world`). Raises CourseModelError when the files are missing,
     corrupt, or the world differs.
     """
+    folder = _folder_of(name, folder)
     manifest, payload = read_weights(name, folder)
     if data is not None:
         check_world(manifest["world"]["fingerprint"], data, f"course model {name!r}")
-    if payload["kind"] == "mlp":
+    if payload["kind"] != "vae":
         return baseline_from_state(payload["state"])
     config = RunConfig.from_dict(payload["config"], origin=f"course model {name!r}")
     model = build_model(config, load_decoder=False)
@@ -162,12 +170,13 @@ def check_shipped(
     Returns the largest relative difference; raises CourseModelError when one exceeds ``rtol`` (the
     metrics are means over thousands of frames, so round-off moves them by about 1e-6 relative).
     """
-    manifest = read_manifest(name)
+    folder = _folder_of(name, None)
+    manifest = read_manifest(name, folder)
     world = manifest["world"]["name"]
     if world not in WORLDS:
         raise CourseModelError(f"course model {name!r}: unknown world {world!r} in its manifest")
     data = course_world(world, cache_dir)
-    predictor = load_course_model(name, data)
+    predictor = load_course_model(name, data, folder)
     key_set = "test_metrics" if full else "check_metrics"
     metrics = course_metrics(predictor, data, 1 if full else CHECK_STRIDE)
     worst = 0.0

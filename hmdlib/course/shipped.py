@@ -41,6 +41,7 @@ __all__ = [
     "FINGERPRINT_RTOL",
     "CourseModelError",
     "world_fingerprint",
+    "windows_fingerprint",
     "check_world",
     "course_metrics",
     "half_precision",
@@ -78,26 +79,27 @@ def world_fingerprint(data) -> dict[str, Any]:
     "rotation_abs"}}``: the sums over every frame of the joint positions (m), their absolute values, and the
     absolute values of the local rotation matrices' entries.
     """
-    out = {}
-    for split in ("train", "validation", "test"):
-        w = data.split(split)
-        t = w.global_poses[..., :3, 3].double()
-        out[split] = {
-            "windows": len(w),
-            "frames": int(w.global_poses.shape[0]),
-            "sequences": len(w.sequence_names),
-            "length": int(w.length),
-            "translation_sum": float(t.sum()),
-            "translation_abs": float(t.abs().sum()),
-            "rotation_abs": float(w.local_rotations.double().abs().sum()),
-        }
-    return out
+    return {split: windows_fingerprint(data.split(split)) for split in ("train", "validation", "test")}
+
+
+def windows_fingerprint(w) -> dict[str, Any]:
+    """The fingerprint of one split (a ``MotionWindows``): the entries of :func:`world_fingerprint`."""
+    t = w.global_poses[..., :3, 3].double()
+    return {
+        "windows": len(w),
+        "frames": int(w.global_poses.shape[0]),
+        "sequences": len(w.sequence_names),
+        "length": int(w.length),
+        "translation_sum": float(t.sum()),
+        "translation_abs": float(t.abs().sum()),
+        "rotation_abs": float(w.local_rotations.double().abs().sum()),
+    }
 
 
 def check_world(expected: dict[str, Any], data, what: str, rtol: float = FINGERPRINT_RTOL) -> None:
     """Raise CourseModelError naming ``what`` when ``data`` is not the world of the fingerprint ``expected``
     (counts equal, statistics within ``rtol`` relative, of the larger of the two values)."""
-    actual = world_fingerprint(data)
+    actual = {split: windows_fingerprint(data.split(split)) for split in expected}
     problems = []
     for split, stats in expected.items():
         for key, value in stats.items():
