@@ -12,7 +12,7 @@ import sys
 
 from hmdlib.errors import HmdError
 
-SUBCOMMAND_MODULES = ("data", "train", "evaluate", "sweep", "figures", "course", "stream")
+SUBCOMMAND_MODULES = ("data", "train", "evaluate", "sweep", "study", "figures", "course", "stream")
 
 
 def build_parser() -> argparse.ArgumentParser:

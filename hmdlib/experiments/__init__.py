@@ -1,7 +1,20 @@
 """Experiments: the paper's hyper-parameter sweep (Section 5.2), on this machine or a Ray cluster, and its
-results table."""
+results table; the real-motion study (models 0-4 and the baselines trained on one source, scored on others,
+docs/results_real.md) and its report."""
 
 from hmdlib.experiments.ray_backend import RayOptions
+from hmdlib.experiments.real_study import (
+    BASELINE_SPECS,
+    StudyOptions,
+    beta_check,
+    checkpoint_diversity,
+    load_study,
+    render_report,
+    run_study,
+    sample_diversity,
+    study_config,
+    update_docs_block,
+)
 from hmdlib.experiments.results import read_results, read_rows, write_results
 from hmdlib.experiments.sweep import (
     BACKENDS,
@@ -23,6 +36,7 @@ from hmdlib.experiments.sweep import (
 
 __all__ = [
     "BACKENDS",
+    "BASELINE_SPECS",
     "MODEL_IDS",
     "PRESETS",
     "PlannedRun",
@@ -30,15 +44,24 @@ __all__ = [
     "RunOutcome",
     "SweepGrid",
     "SweepPreset",
+    "StudyOptions",
     "SweepResult",
     "base_config",
+    "beta_check",
+    "checkpoint_diversity",
     "execute_run",
     "expand_grid",
     "finished_row",
+    "load_study",
     "prepare_sweep_data",
     "read_results",
     "read_rows",
+    "render_report",
     "run_id",
+    "run_study",
     "run_sweep",
+    "sample_diversity",
+    "study_config",
+    "update_docs_block",
     "write_results",
 ]
