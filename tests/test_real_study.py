@@ -74,6 +74,8 @@ def test_options_name_what_is_wrong():
         ({"max_epochs": 0}, "max_epochs"),
         ({"run_minutes": -1.0}, "run_minutes"),
         ({"models": (2, 2)}, "named twice"),
+        ({"augment": ("twist",)}, "unknown lever 'twist'"),
+        ({"augment": ("mirror",), "train_data": ("synthetic",)}, "augments real training clips"),
     ]:
         with pytest.raises(
             ConfigError, match=message.replace("[", r"\[").replace("(", r"\(").replace(")", r"\)")
@@ -94,6 +96,8 @@ def test_options_name_what_is_wrong():
         64,
     )
     assert config.data_paths == ("bandai",) and config.decoder_checkpoint == "m0.pt"
+    assert rs.study_config(2, "pelvis", ["bandai"], augment=["mirror"]).augment == ("mirror",)
+    assert rs.StudyOptions(augment=["mirror", "speed:1.25"]).augment == ("mirror", "speed:1.25")
 
 
 @pytest.mark.parametrize(
@@ -107,6 +111,8 @@ def test_options_name_what_is_wrong():
         (["report", "--block", "a b"], "--block"),
         (["diversity", "--data", "synthetic", "--checkpoints", "m4"], "expected NAME=PATH"),
         (["diversity", "--data", "synthetic", "--checkpoints", "m4=/no/such.pt"], "no such file"),
+        (["run", "--data", "synthetic", "--augment", "mirror"], "augments real training clips"),
+        (["run", "--augment", "speed:9"], "speed must be within 0.5..2"),
     ],
 )
 def test_cli_errors_are_named(argv, message, toy_world, tmp_path, capsys):

@@ -73,6 +73,13 @@ def _common(q: argparse.ArgumentParser) -> None:
     )
     q.add_argument("--frame", choices=("pelvis", "headset"), default="pelvis", help="canonical frame")
     q.add_argument(
+        "--augment",
+        nargs="+",
+        default=[],
+        metavar="LEVER",
+        help="augment the training clips: mirror, speed:S (0.5..2), height:DY (m); one copy per lever",
+    )
+    q.add_argument(
         "--out", type=Path, default=Path("runs/real"), help="results and checkpoints (default runs/real)"
     )
     add_cache_dir_option(q)
@@ -188,6 +195,7 @@ def _options(args: argparse.Namespace, **extra):
         overrides=tuple(args.overrides),
         workers=args.workers,
         cache_dir=None if args.cache_dir is None else str(args.cache_dir),
+        augment=tuple(args.augment),
         **extra,
     )
 

@@ -61,7 +61,11 @@ def prepare_data(config, cache_dir=None, progress: bool = False):
         return prepare_synthetic(config.data_minutes, config.data_seed, config.frame, cache_dir, progress)
     if config.data_source == "real":
         return prepare_real(
-            list(config.data_paths), frame=config.frame, cache_dir=cache_dir, progress=progress
+            list(config.data_paths),
+            frame=config.frame,
+            cache_dir=cache_dir,
+            progress=progress,
+            augment=config.augment,
         )
     raise ConfigError(f"data_source: unknown source {config.data_source!r}")
 

@@ -24,6 +24,8 @@ import torch
 
 import hmdlib
 from hmdlib.data import cache
+from hmdlib.data.augment import augment as augment_sequences
+from hmdlib.data.augment import check_levers
 from hmdlib.data.motion import SOURCE_FPS_RANGE, MotionSequence, Provenance, check_source_fps
 from hmdlib.data.preprocess import (
     PREPROCESS_VERSION,
@@ -35,13 +37,11 @@ from hmdlib.data.preprocess import (
     TRAIN_LENGTH,
     VALIDATION_FRACTION,
     check_frame,
-    downsample,
-    downsample_factor,
     split_sequences,
 )
+from hmdlib.data.resample import decimation_factor, resample
 from hmdlib.data.windows import RATE_TOLERANCE, MotionWindows
 from hmdlib.errors import ConfigError, HmdError, MotionDataError, ShortClipError
-from hmdlib.geometry import so3
 
 __all__ = [
     "PreparedData",
@@ -66,14 +66,15 @@ SOURCE_SUFFIXES = (".bvh", ".npz")
 # Modules whose source defines the prepared numbers; their hashes are part of every cache key.
 _CORE_MODULES = (
     "hmdlib.data.preprocess",
+    "hmdlib.data.resample",
     "hmdlib.data.windows",
     "hmdlib.data.motion",
     "hmdlib.skeleton.smpl22",
     "hmdlib.skeleton.kinematics",
     "hmdlib.geometry.se3",
 )
-# datasets itself: prepare_sequences and the manifest it writes (and, for real data, resample() and the
-# clip rules) decide the numbers of both kinds
+# datasets itself: prepare_sequences and the manifest it writes (and, for real data, the clip rules) decide
+# the numbers of both kinds
 _SYNTHETIC_MODULES = ("hmdlib.data.synthetic", "hmdlib.data.datasets")
 _REAL_MODULES = (
     "hmdlib.data.bvh_parser",
@@ -135,55 +136,6 @@ def _content_digest(sequences: Sequence[MotionSequence]) -> str:
 
 
 # -- what a usable clip is: the one place that decides (importers, load_source, prepare_sequences) ------------
-def resample(sequence: MotionSequence, target_fps: float = TARGET_FPS) -> MotionSequence:
-    """``sequence`` at exactly ``target_fps`` (within ``RATE_TOLERANCE``), so that every window's frame rate is
-    the one it is labelled with.
-
-    Rates that an integer ``k`` brings within 1 % of the target (30, 60, 120, 240 Hz; BVH's 30.00003) are
-    decimated, every ``k``-th frame as in the paper (:func:`hmdlib.data.preprocess.downsample`: 30 Hz data is
-    returned as it is). Any other rate (100 Hz, whose decimation gives 33.3 Hz; 50, 25, 24 Hz) is
-    **interpolated** at ``t = n / target_fps`` inside the clip: rotations by slerp between the two nearest
-    source frames (``R0 exp(w log(R0^T R1))``), the root linearly, factors from the nearest frame. Our choice:
-    decimating 100 Hz to 33.3 Hz and labelling it 30 Hz made velocities and jitter 11 % wrong.
-    Raises :class:`MotionDataError` for a frame rate outside :data:`SOURCE_FPS_RANGE`.
-    """
-    fps = check_source_fps(sequence.fps, f"{sequence.provenance.source} ({sequence.name})")
-    if _decimation(fps, target_fps) is not None:
-        return downsample(sequence, target_fps)
-    return _interpolate(sequence, float(target_fps))
-
-
-def _decimation(fps: float, target_fps: float) -> int | None:
-    """The factor ``k`` when every ``k``-th frame gives ``target_fps`` within ``RATE_TOLERANCE``, else None."""
-    k = downsample_factor(fps, target_fps)
-    return k if abs(fps / k - target_fps) <= RATE_TOLERANCE * target_fps else None
-
-
-def _interpolate(sequence: MotionSequence, target_fps: float) -> MotionSequence:
-    T, fps = sequence.num_frames, float(sequence.fps)
-    n = int(np.floor((T - 1) * target_fps / fps + 1e-9)) + 1  # output frames inside [0, (T - 1) / fps]
-    u = np.arange(n, dtype=np.float64) * (fps / target_fps)  # source frame position of each output frame
-    i0 = np.minimum(np.floor(u).astype(np.int64), max(T - 2, 0))
-    i1 = np.minimum(i0 + 1, T - 1)
-    w = torch.from_numpy(u - i0)
-    R = sequence.local_rotations.double()
-    R0, R1 = R[i0], R[i1]
-    rel = so3.log(R0.transpose(-1, -2) @ R1)  # [n, 22, 3]
-    local = R0 @ so3.exp(w[:, None, None] * rel)
-    root = sequence.root_position.double()
-    position = (1 - w)[:, None] * root[i0] + w[:, None] * root[i1]
-    nearest = np.minimum(np.rint(u).astype(np.int64), T - 1)
-    return MotionSequence(
-        name=sequence.name,
-        local_rotations=local.float().contiguous(),
-        root_position=position.float().contiguous(),
-        fps=target_fps,
-        provenance=sequence.provenance,
-        skeleton=sequence.skeleton,
-        factors={key: np.asarray(v)[nearest] for key, v in sequence.factors.items()},
-    )
-
-
 def short_clip_problem(sequence: MotionSequence, min_frames: int = TEST_LENGTH) -> str | None:
     """The rule for a clip's length: at least ``min_frames`` (L_test = 64) frames at its (resampled) rate.
 
@@ -224,6 +176,7 @@ def prepare_sequences(
     stride: int = STRIDE,
     target_fps: float = TARGET_FPS,
     datasets: Sequence[str] | None = None,
+    augment: Sequence[str] = (),
 ) -> PreparedData:
     """The paper's preprocessing (Sec. 5.1) of in-memory sequences, no cache.
 
@@ -231,12 +184,15 @@ def prepare_sequences(
     reaches the rate, interpolation otherwise), drop those shorter than ``test_length`` frames (each named,
     with its length, in ``manifest["dropped"]`` and ``manifest["log"]``), split by sequence within each
     dataset (``datasets``, default ``provenance.dataset``), window (train/validation ``train_length``, test
-    ``test_length``, ``stride``) in the canonical ``frame``.
+    ``test_length``, ``stride``) in the canonical ``frame``. ``augment``: levers of
+    :mod:`hmdlib.data.augment` (``"mirror"``, ``"speed:1.25"``, ...), each adding one copy of every *training*
+    clip to the training windows (never to validation or test; listed in ``manifest["augment"]``).
     Raises :class:`MotionDataError` when there are no sequences, a frame rate is outside
     :data:`SOURCE_FPS_RANGE`, or none is long enough (naming every clip and its length),
     :class:`ConfigError` for an unknown ``frame`` or bad lengths.
     """
     check_frame(frame)
+    levers = check_levers(augment)
     if not (
         isinstance(train_length, int) and isinstance(test_length, int) and 1 <= train_length <= test_length
     ):
@@ -262,7 +218,7 @@ def prepare_sequences(
             "fps": float(r.fps),
             "frames": r.num_frames,
         }
-        if _decimation(float(s.provenance.source_fps), target_fps) is None:
+        if decimation_factor(float(s.provenance.source_fps), target_fps) is None:
             # interpolated (resample, here or in load_source), not decimated; only these records carry the key
             info["downsample"] = None
             info["resampled"] = (
@@ -297,13 +253,17 @@ def prepare_sequences(
     windows = {}
     for name in SPLITS:
         members = [i for i, sp in enumerate(splits) if sp == name]
+        clips, tags = [kept[i] for i in members], [kept_datasets[i] for i in members]
+        if name == "train" and levers:
+            copies = augment_sequences(clips, levers)
+            clips, tags = clips + copies, tags + tags * len(levers)
         windows[name] = MotionWindows.from_sequences(
-            [kept[i] for i in members],
+            clips,
             length=test_length if name == "test" else train_length,
             stride=stride,
             frame=frame,
             keep_height=keep_height,
-            datasets=[kept_datasets[i] for i in members],
+            datasets=tags,
             fps=fps,
         )
     for rec, sp in zip(records, splits, strict=True):
@@ -332,6 +292,8 @@ def prepare_sequences(
         "factors": list(windows["train"].factor_names),
         "log": log,
     }
+    if levers:  # only then: the manifests (and hashes) of unaugmented data stay what they were
+        manifest["augment"] = {"levers": list(levers), "train_clips_added": len(levers) * splits.count("train")}
     return PreparedData(**windows, manifest=manifest, manifest_hash=_manifest_hash(manifest))
 
 
@@ -605,14 +567,17 @@ def prepare_real(
     workers: int = 1,
     rebuild: bool = False,
     use_cache: bool = True,
+    augment: Sequence[str] = (),
 ) -> PreparedData:
     """Import AMASS ``.npz`` / BVH files or folders (:func:`discover_sources`), preprocess, cache.
 
     ``dataset`` tags every file (and picks the BVH skeleton map); by default each importer's tag is used,
     and the test/validation hold-out is drawn per tag. ``workers > 1`` imports files in that many processes.
     The cache key holds each file's name and SHA-256 and the importers' code hashes. Files that fail to
-    import are listed in ``manifest["skipped"]``; if none imports, :class:`MotionDataError`.
+    import are listed in ``manifest["skipped"]``; if none imports, :class:`MotionDataError`. ``augment``: the
+    levers of :mod:`hmdlib.data.augment`, applied to the training clips (:func:`prepare_sequences`).
     """
+    levers = check_levers(augment)
     files = discover_sources(paths)
     if not (isinstance(workers, int) and workers >= 1):
         raise ConfigError(f"workers: must be a positive integer, got {workers!r}")
@@ -623,6 +588,8 @@ def prepare_real(
         "preprocess": options,
         "code": cache.code_fingerprint(_CORE_MODULES + _REAL_MODULES),
     }
+    if levers:  # only then, so that the cache entries of unaugmented data keep their keys
+        spec["augment"] = [list(levers), cache.code_fingerprint(("hmdlib.data.augment",))]
 
     def build() -> PreparedData:
         sequences, skipped = _load_all(files, dataset, workers, progress)
@@ -631,7 +598,9 @@ def prepare_real(
             raise MotionDataError(
                 f"prepare_real: none of the {len(files)} files could be imported ({reasons})"
             )
-        data = prepare_sequences(sequences, frame=frame, keep_height=keep_height, split_seed=split_seed)
+        data = prepare_sequences(
+            sequences, frame=frame, keep_height=keep_height, split_seed=split_seed, augment=levers
+        )
         data.manifest["sources"] = [str(f) for f in files]
         data.manifest["skipped"] = skipped
         return data

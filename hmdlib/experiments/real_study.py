@@ -46,6 +46,7 @@ import torch
 
 from hmdlib.atomic_write import atomic_write_json, atomic_write_text
 from hmdlib.data import PreparedData, canonical_transforms
+from hmdlib.data.augment import check_levers
 from hmdlib.errors import ConfigError
 from hmdlib.evaluation.baselines import build_baseline, save_baseline
 from hmdlib.evaluation.evaluation_sets import (
@@ -203,7 +204,9 @@ class StudyOptions:
     epoch limit (early stopping on validation). num_samples: samples of q(z | x) per frame for the
     diversity of models 1-4 (< 2: none). limit_windows: quick runs, at most that many evenly spaced windows
     per split and test set (0: all). model0_decoder: a checkpoint whose decoder model 0 freezes (it then
-    trains only a full-body encoder for it: the recalibration of docs/models.md).
+    trains only a full-body encoder for it: the recalibration of docs/models.md). augment: levers of
+    :mod:`hmdlib.data.augment` (``"mirror"``, ``"speed:1.25"``, ``"height:0.05"``) applied to the training
+    clips of real ``train_data``, for the models and the baselines alike.
     """
 
     frame: str = "pelvis"
@@ -224,12 +227,16 @@ class StudyOptions:
     model0_decoder: str | None = None
     workers: int = 1
     cache_dir: str | None = None
+    augment: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.frame not in ("pelvis", "headset"):
             raise ConfigError(f"frame: must be 'pelvis' or 'headset', got {self.frame!r}")
         for name in ("train_data", "test_data", "models", "baselines", "overrides"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
+        object.__setattr__(self, "augment", check_levers(self.augment))
+        if self.augment and "synthetic" in self.train_data:
+            raise ConfigError("augment: augments real training clips; the synthetic world has its own factors")
         if not self.train_data:
             raise ConfigError("train_data: give at least one source (bandai, a folder, or synthetic)")
         if "synthetic" in self.train_data and len(self.train_data) > 1:
@@ -290,6 +297,7 @@ def study_config(
     overrides: Sequence[str] = (),
     decoder_checkpoint: str | Path = "",
     synthetic_minutes: float = 3.0,
+    augment: Sequence[str] = (),
 ) -> RunConfig:
     """The RunConfig of model ``setting`` in the study: :data:`STUDY_CONFIG`, the setting, ``frame``, the data,
     then ``beta`` / ``max_epochs`` / ``patience`` where given, the frozen decoder, and last ``overrides``
@@ -301,7 +309,7 @@ def study_config(
     if list(train_data) == ["synthetic"]:
         values.update(data_source="synthetic", data_minutes=float(synthetic_minutes))
     else:
-        values.update(data_source="real", data_paths=tuple(str(p) for p in train_data))
+        values.update(data_source="real", data_paths=tuple(str(p) for p in train_data), augment=tuple(augment))
     for name, value in (("beta", beta), ("max_epochs", max_epochs), ("patience", patience)):
         if value is not None:
             values[name] = value
@@ -331,6 +339,7 @@ def prepare_study_data(options: StudyOptions, progress: bool = False) -> Prepare
             cache_dir=options.cache_dir,
             progress=progress,
             workers=options.workers,
+            augment=options.augment,
         )
     if options.limit_windows:
         data = dataclasses.replace(
@@ -608,6 +617,7 @@ def run_study(
             overrides=options.overrides,
             decoder_checkpoint=decoder,
             synthetic_minutes=options.synthetic_minutes,
+            augment=options.augment,
         )
         log(f"training {key} (beta={config.beta:g}, d={config.latent_dim}, n={config.num_blocks})")
         model, info = train_study_model(
@@ -726,6 +736,7 @@ def beta_check(
             patience=0,
             overrides=options.overrides,
             synthetic_minutes=options.synthetic_minutes,
+            augment=options.augment,
         ).replace(name=f"beta{beta:g}")
         log(f"beta check: model {setting}, beta {beta:g}, {epochs} epochs")
         model, _ = train_study_model(config, data, folder / f"beta{beta:g}", progress=progress, log=log)

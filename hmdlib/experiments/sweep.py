@@ -301,7 +301,13 @@ def prepare_sweep_data(config: RunConfig, cache_dir: str | Path | None = None, p
         return prepare_synthetic(
             config.data_minutes, config.data_seed, config.frame, cache_dir=cache_dir, progress=progress
         )
-    return prepare_real(list(config.data_paths), frame=config.frame, cache_dir=cache_dir, progress=progress)
+    return prepare_real(
+        list(config.data_paths),
+        frame=config.frame,
+        cache_dir=cache_dir,
+        progress=progress,
+        augment=config.augment,
+    )
 
 
 # ---- finished runs ---------------------------------------------------------------------------------------

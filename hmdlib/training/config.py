@@ -26,6 +26,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
+from hmdlib.data.augment import check_levers
 from hmdlib.errors import ConfigError
 from hmdlib.skeleton import HEAD_AND_HANDS
 
@@ -116,6 +117,7 @@ ADDED_FIELDS = {
     "dropout_rate": 0.0,
     "dropout_both_hands": 0.25,
     "dropout_head_only": 0.0,
+    "augment": [],
 }
 """Fields added after the first release, with their defaults: :meth:`RunConfig.identity_hash` includes one only
 when it differs from its default, so every run configured before it existed keeps its identity (its cache
@@ -161,7 +163,8 @@ class RunConfig:
     the left or the right one. Both need ``input_mask``.
 
     Data: ``data_source`` ("synthetic" or "real"), ``data_minutes`` and ``data_seed`` (synthetic),
-    ``data_paths`` (real), ``frame`` ("pelvis" or "headset").
+    ``data_paths`` (real), ``augment`` (real: levers of :mod:`hmdlib.data.augment` applied to the training
+    clips, e.g. ``["mirror", "speed:1.25"]``), ``frame`` ("pelvis" or "headset").
 
     ``decoder_checkpoint``: a setting-0 checkpoint whose decoder settings 3 and 4 load and freeze (and whose
     encoder is the teacher of posterior matching). Setting 0 may name one too, of any setting (ours): it then
@@ -200,6 +203,7 @@ class RunConfig:
     data_minutes: float = 30.0
     data_seed: int = 0
     data_paths: tuple[str, ...] = field(default_factory=tuple)
+    augment: tuple[str, ...] = field(default_factory=tuple)
     frame: str = "pelvis"
     input_mask: bool = False
     dropout_rate: float = 0.0
@@ -274,6 +278,13 @@ class RunConfig:
             raise bad("name", f"not usable as a run folder name: {problem}")
         if self.data_source == "real" and not self.data_paths:
             raise bad("data_paths", 'data_source = "real" needs at least one path')
+        if self.augment:
+            if self.data_source != "real":
+                raise bad("augment", "augments real training clips (data_source = \"real\"); the synthetic world has its own factors")
+            try:
+                check_levers(self.augment)
+            except ConfigError as error:
+                raise bad("augment", str(error).removeprefix("augment: ")) from None
         if not self.device.startswith(_DEVICES_PREFIX):
             raise bad("device", f"must start with one of {_DEVICES_PREFIX}")
 
@@ -299,6 +310,7 @@ class RunConfig:
         """Plain dict of all fields (tuples as lists), JSON- and TOML-friendly."""
         out = dataclasses.asdict(self)
         out["data_paths"] = list(self.data_paths)
+        out["augment"] = list(self.augment)
         return out
 
     @classmethod
@@ -309,8 +321,9 @@ class RunConfig:
         if unknown:
             raise ConfigError(f"{origin}: unknown field(s) {unknown}; known fields: {sorted(known)}")
         values = dict(values)
-        if "data_paths" in values and isinstance(values["data_paths"], list):
-            values["data_paths"] = tuple(values["data_paths"])
+        for name in ("data_paths", "augment"):
+            if name in values and isinstance(values[name], list):
+                values[name] = tuple(values[name])
         for f in dataclasses.fields(cls):  # TOML writes 1 for 1.0; accept ints for float fields
             if f.name in values and _field_kind(f) is float and type(values[f.name]) is int:
                 values[f.name] = float(values[f.name])
