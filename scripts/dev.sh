@@ -54,12 +54,13 @@ execute_notebook() {  # one notebook into build/notebooks/, its log beside it; p
 
 run_notebooks() {
     # Each notebook's kernel uses one torch thread, so NOTEBOOK_JOBS (default: the CPU count, at most 2)
-    # notebooks run at once, the longest first, except that 04 and 06 wait for 03: 04-06 all need the course
-    # world, which the first builds while the other would wait for it (the cache is locked per entry).
+    # notebooks run at once, the longest first (07, which needs no world), except that 04 and 06 wait for 03:
+    # 04-06 all need the course world, which the first builds while the other would wait for it (the cache is
+    # locked per entry).
     mkdir -p build/notebooks
     local jobs=${NOTEBOOK_JOBS:-$(nproc 2>/dev/null || echo 1)}
     [ "$jobs" -gt 2 ] && jobs=2
-    local order=(notebooks/05_*.ipynb notebooks/03_*.ipynb notebooks/04_*.ipynb notebooks/06_*.ipynb notebooks/07_*.ipynb notebooks/01_*.ipynb notebooks/02_*.ipynb)
+    local order=(notebooks/07_*.ipynb notebooks/05_*.ipynb notebooks/03_*.ipynb notebooks/04_*.ipynb notebooks/06_*.ipynb notebooks/01_*.ipynb notebooks/02_*.ipynb)
     local nb all=()
     for nb in notebooks/[0-9][0-9]_*.ipynb; do
         [ -e "$nb" ] || { echo "no notebooks found in notebooks/" >&2; exit 1; }
