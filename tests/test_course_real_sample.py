@@ -59,8 +59,9 @@ def test_the_sample_fits_its_budgets_and_carries_its_licences():
     models = list((REAL_SAMPLE_DIR / "models").glob("*.pt"))
     assert sorted(p.stem for p in models) == sorted(REAL_RUNS)
     assert sum(p.stat().st_size for p in models) <= 10 * 2**20
-    assert "Attribution-NonCommercial 4.0 International" in (REAL_SAMPLE_DIR / "LICENSE-bandai").read_text()
-    assert "mocap.cs.cmu.edu" in (REAL_SAMPLE_DIR / "LICENSE-cmu.txt").read_text()
+    assert "Attribution-NonCommercial 4.0 International" in (REAL_SAMPLE_DIR / "bandai" / "LICENSE").read_text()
+    assert "mocap.cs.cmu.edu" in (REAL_SAMPLE_DIR / "cmu" / "LICENSE.txt").read_text()
+    assert "CC BY-NC 4.0" in (REAL_SAMPLE_DIR / "models" / "LICENSE.md").read_text()
     readme = (REAL_SAMPLE_DIR / "README.md").read_text()
     for text in ("CC BY-NC 4.0", "arXiv:2306.08861", "NSF EIA-0196217", "No AMASS data"):
         assert text in readme
