@@ -54,20 +54,10 @@ def add_parser(subparsers) -> None:
 
 
 def prepare_data(config, cache_dir=None, progress: bool = False):
-    """The ``PreparedData`` a config names (synthetic or real), cached."""
-    from hmdlib.data.datasets import prepare_real, prepare_synthetic
+    """The ``PreparedData`` a config names (synthetic or real), cached: the sweep's, one way for both."""
+    from hmdlib.experiments.sweep import prepare_sweep_data
 
-    if config.data_source == "synthetic":
-        return prepare_synthetic(config.data_minutes, config.data_seed, config.frame, cache_dir, progress)
-    if config.data_source == "real":
-        return prepare_real(
-            list(config.data_paths),
-            frame=config.frame,
-            cache_dir=cache_dir,
-            progress=progress,
-            augment=config.augment,
-        )
-    raise ConfigError(f"data_source: unknown source {config.data_source!r}")
+    return prepare_sweep_data(config, cache_dir, progress)
 
 
 def run(args: argparse.Namespace) -> int:
