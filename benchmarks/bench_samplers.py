@@ -18,8 +18,8 @@ both feet on the floor (the legs follow from the head and hands). The target is
 Printed, per d and frame:
 
 1. emcee's cost per step, ``vectorize=True`` (one batched decoder call per half-ensemble) against
-   ``vectorize=False`` (one call per walker), the same walkers and seed, for W = 2d + 2 walkers and the
-   ``--speed-walkers`` sizes (64 and 128); target: >= 20x. W calls of one row against two of W/2 rows: the
+   ``vectorize=False`` (one call per walker), the same walkers, for W = 2d + 2 walkers and the
+   ``--speed-walkers`` sizes (64 and 128), best of 3 rounds after a warm-up; target: >= 20x. W calls of one row against two of W/2 rows: the
    speed-up is at most W/2 (17 for the 34 walkers at d = 16), reached if W/2 rows cost what one does.
    ``--speed-only`` prints only this.
 2. emcee (W = 2d + 2 walkers from q), HMC and NUTS (4 chains from q, step size and diagonal mass matrix
@@ -39,6 +39,7 @@ import os
 import time
 from pathlib import Path
 
+import emcee
 import numpy as np
 import torch
 
@@ -151,14 +152,21 @@ def summary(name, result, seconds, model, evaluations):
     return diag
 
 
-def emcee_speed(posterior, init, steps_vec: int, steps_loop: int):
-    t = time.perf_counter()
-    run_emcee(posterior.log_prob, init, num_steps=steps_vec, seed=0)
-    per_vec = (time.perf_counter() - t) / steps_vec
-    t = time.perf_counter()
-    run_emcee(posterior.log_prob, init, num_steps=steps_loop, seed=0, vectorize=False)
-    per_loop = (time.perf_counter() - t) / steps_loop
-    return per_vec, per_loop
+def emcee_speed(posterior, init, steps_vec: int, steps_loop: int, rounds: int = 3):
+    """emcee's seconds per step, vectorised and per walker: the same walkers, each arm warmed up by 3 steps
+    (first-call allocations), then the best of ``rounds`` timed runs of ``run_mcmc`` (the step alone, not
+    run_emcee's checks and autocorrelation)."""
+    per_step = []
+    for vectorize, steps in ((True, steps_vec), (False, steps_loop)):
+        sampler = emcee.EnsembleSampler(*init.shape, posterior.log_prob, vectorize=vectorize)
+        sampler.run_mcmc(init, 3)
+        best = np.inf
+        for _ in range(rounds):
+            t = time.perf_counter()
+            sampler.run_mcmc(None, steps)
+            best = min(best, (time.perf_counter() - t) / steps)
+        per_step.append(best)
+    return tuple(per_step)
 
 
 def importance_resampling(model, posterior, q, num: int, widen: float, generator):
