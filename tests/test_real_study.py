@@ -183,6 +183,10 @@ def test_tiny_run_writes_results_equal_to_hmd_evaluate_and_report_fills_the_bloc
     assert "diversity" not in methods["model0"]  # model 0 sees the whole body: nothing to sample
     assert d["apd_cm"] > 0 and d["best_of_s_mpjpe_cm"] <= d["sample_mpjpe_cm"] + 1e-9
     assert d["interval_expected_coverage_pct"] == 50.0 and 0 <= d["legs_interval_coverage_pct"] <= 100
+    # sampled on every test set, the held-out one being "diversity"
+    by_set = methods["model2"]["diversity_by_set"]
+    assert list(by_set) == ["synthetic", str(clips)] and by_set["synthetic"] == d
+    assert by_set[str(clips)]["num_frames"] == 4 * header["test_sets"][str(clips)]["windows"]
 
     # the same numbers as hmd evaluate: a baseline fitted there, the saved baseline, the trained checkpoint
     for extra, key in (
@@ -233,26 +237,35 @@ def test_tiny_run_writes_results_equal_to_hmd_evaluate_and_report_fills_the_bloc
     # report: only the marked block of the docs file changes
     begin, end = rs.block_markers()
     doc = tmp_path / "doc.md"
-    doc.write_text(f"intro\n\n{begin}\nold\n{end}\noutro ü\n", encoding="utf-8")
+    doc.write_text(f"intro\n\n{begin}\nSTALE BLOCK\n{end}\noutro ü\n", encoding="utf-8")
     figure = tmp_path / "fig.png"
     argv = ["study", "report", "--out", str(out), "--update-docs", str(doc), "--figure", str(figure)]
     code, printed, _ = _run(argv, capsys)
     text = doc.read_text(encoding="utf-8")
     assert code == 0 and text.startswith(f"intro\n\n{begin}\n") and text.endswith(f"\n{end}\noutro ü\n")
-    assert "old" not in text and "model 2 (head+hands, 16 frames)" in text and "8-NN, no history" in text
+    assert "STALE BLOCK" not in text and "model 2 (head+hands, 16 frames)" in text and "8-NN, no history" in text
     assert "### pelvis frame, test on synthetic (" in text and f"test on {clips} (" in text
     assert "| ground truth |" in text and figure.stat().st_size > 1000
+    # coverage beside each accuracy table: a filled cell for the sampled models, empty for the baselines
+    clips_table = text.split(f"test on {clips} (")[1].split("###")[0]
+    header_line = next(line for line in clips_table.splitlines() if line.startswith("| method"))
+    assert header_line.endswith("| legs 90 % cover % | 90 % cover % |")
+    cover = methods["model4"]["diversity_by_set"][str(clips)]["interval_coverage_pct"]
+    row = next(line for line in clips_table.splitlines() if line.startswith("| model 4 "))
+    assert row.endswith(f" {cover:.2f} |")
+    assert next(line for line in clips_table.splitlines() if line.startswith("| mean pose ")).endswith("| | |")
+    assert "against 50.0 % for a calibrated sampler" in clips_table
     block = text.split(begin)[1].split(end)[0].strip()
     assert block in printed
     # a named block is written between its own markers, the main block is left as it is
     named_begin, named_end = rs.block_markers("long")
-    doc.write_text(f"{begin}\nmain\n{end}\n{named_begin}\nold\n{named_end}\n")
+    doc.write_text(f"{begin}\nmain\n{end}\n{named_begin}\nSTALE BLOCK\n{named_end}\n")
     assert (
         _run(["study", "report", "--out", str(out), "--update-docs", str(doc), "--block", "long"], capsys)[0]
         == 0
     )
     text = doc.read_text()
-    assert text.startswith(f"{begin}\nmain\n{end}\n{named_begin}\n") and "old" not in text
+    assert text.startswith(f"{begin}\nmain\n{end}\n{named_begin}\n") and "STALE BLOCK" not in text
     for body in ("no markers", f"{begin}\n{end}\n{begin}\n{end}\n", f"{end}\n{begin}\n"):
         doc.write_text(body)
         code, _, err = _run(["study", "report", "--out", str(out), "--update-docs", str(doc)], capsys)

@@ -636,7 +636,12 @@ def run_study(
             "results": _results(results),
         }
         if setting != 0 and options.num_samples >= 2:
-            entry["diversity"] = sample_diversity(model, held_out.windows, options.num_samples, generator)
+            # every set, so that the interval coverage stands beside each accuracy table
+            by_set = {
+                s.name: sample_diversity(model, s.windows, options.num_samples, generator) for s in sets
+            }
+            entry["diversity"] = by_set[held_out.name]
+            entry["diversity_by_set"] = by_set
         entry["eval_seconds"] = time.perf_counter() - start
         entry["created"] = _now()
         atomic_write_json(_method_file(out, frame, key), entry, indent=1)
@@ -887,27 +892,41 @@ def _set_metrics(entry: dict, test: str) -> dict | None:
     return None if r is None else r["metrics"]
 
 
+def _set_coverage(entry: dict, test: str) -> dict | None:
+    return entry.get("diversity_by_set", {}).get(test)
+
+
 def metrics_table(methods: Mapping[str, dict], test: str) -> str:
-    """One row per method scored on ``test`` (:data:`METRIC_COLUMNS`), then the ground truth's smoothness."""
+    """One row per method scored on ``test`` (:data:`METRIC_COLUMNS`), then the ground truth's smoothness.
+
+    Where models were sampled on ``test`` (``diversity_by_set``), :data:`COVERAGE_COLUMNS` follow: how often
+    their samples' 90 % intervals hold the true joints (empty for methods without samples)."""
     order = [k for k in _ordered(methods) if _set_metrics(methods[k], test) is not None]
     if not order:
         return "(no results)"
-    rows = [[_label(k), *(_set_metrics(methods[k], test)[key] for _, key in METRIC_COLUMNS)] for k in order]
+    sampled = any(_set_coverage(methods[k], test) for k in order)
+    extra = COVERAGE_COLUMNS if sampled else ()
+
+    def coverage(k: str) -> list:
+        c = _set_coverage(methods[k], test) or {}
+        return [c.get(key) for _, key in extra]
+
+    rows = [
+        [_label(k), *(_set_metrics(methods[k], test)[key] for _, key in METRIC_COLUMNS), *coverage(k)]
+        for k in order
+    ]
     m = _set_metrics(methods[order[0]], test)
-    rows.append(
-        [
-            "ground truth",
-            None,
-            None,
-            None,
-            None,
-            m["gt_acceleration_cm_s2"],
-            m["legs_gt_acceleration_cm_s2"],
-            m["gt_jitter_km_s3"],
-            None,
-        ]
-    )
-    return markdown_table(["method", *(c for c, _ in METRIC_COLUMNS)], rows)
+    truth = [None] * 4 + [m["gt_acceleration_cm_s2"], m["legs_gt_acceleration_cm_s2"], m["gt_jitter_km_s3"]]
+    rows.append(["ground truth", *truth, None, *([None] * len(extra))])
+    return markdown_table(["method", *(c for c, _ in METRIC_COLUMNS), *(c for c, _ in extra)], rows)
+
+
+COVERAGE_COLUMNS = (
+    ("legs 90 % cover %", "legs_interval_coverage_pct"),
+    ("90 % cover %", "interval_coverage_pct"),
+)
+"""The coverage columns :func:`metrics_table` adds for sampled models (:func:`hmdlib.evaluation.interval_metrics`
+at the frames of :data:`DIVERSITY_FRAMES`)."""
 
 
 def diversity_table(methods: Mapping[str, dict]) -> str:
@@ -1005,6 +1024,14 @@ def render_report(study: Mapping[str, Any]) -> str:
                 f"### {frame} frame, test on {test} ({s['windows']} windows x {s['window_length']} frames)\n"
             )
             parts.append(metrics_table(methods, test) + "\n")
+            sampled = next((c for m in methods.values() if (c := _set_coverage(m, test))), None)
+            if sampled is not None:
+                parts.append(
+                    f"Metrics: the posterior mean over all frames. Cover columns: how often the 90 % intervals of "
+                    f"{sampled['num_samples']} samples of q per frame hold the true joint coordinates, at frames "
+                    f"{tuple(sampled['frames'])} of each window ({sampled['num_frames']} frames), against "
+                    f"{sampled['interval_expected_coverage_pct']:.1f} % for a calibrated sampler.\n"
+                )
         frames = next((m["diversity"]["frames"] for m in methods.values() if "diversity" in m), None)
         held_out = next(iter(res.get("test_sets", {})), "held-out")
         if frames is not None:
