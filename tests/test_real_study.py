@@ -273,10 +273,20 @@ def test_tiny_run_writes_results_equal_to_hmd_evaluate_and_report_fills_the_bloc
 
     # diversity of a checkpoint, plain and conditioned on the observed head and hands
     model4 = folder / "model4" / "checkpoint.pt"
-    argv = ["study", "diversity", *base, "--checkpoints", f"m4={model4}"]
-    assert _run(argv, capsys)[0] == 0 and _run([*argv, "--condition"], capsys)[0] == 0
+    argv = ["study", "diversity", *base, "--test-data", str(clips), "--checkpoints", f"m4={model4}"]
+    code, printed, _ = _run(argv, capsys)
+    assert code == 0 and _run([*argv, "--condition"], capsys)[0] == 0
     rows = json.loads((folder / "diversity.json").read_text())
     assert set(rows) == {"m4", "m4+conditioned"}
+    # every test set, the held-out one first and equal to the row's own numbers
+    by_set = rows["m4"]["by_set"]
+    assert list(by_set) == ["synthetic", str(clips)]
+    assert by_set["synthetic"]["mpjpe_cm"] == rows["m4"]["mpjpe_cm"]
+    assert by_set["synthetic"]["interval_coverage_pct"] == rows["m4"]["interval_coverage_pct"]
+    assert by_set[str(clips)]["windows"] == header["test_sets"][str(clips)]["windows"]
+    scored = methods["model4"]["results"][str(clips)]["metrics"]["mpjpe_cm"]
+    assert abs(by_set[str(clips)]["mpjpe_cm"] - scored) < 1e-6  # the same model as the run scored
+    assert f"| m4 | {clips} | {scored:.2f} |" in printed
     plain, conditioned = (rows[k]["spread_vs_error"]["head_and_hands"] for k in ("m4", "m4+conditioned"))
     assert conditioned["error"] < plain["error"]  # the conditioned mean fits the observed joints better
     code, _, err = _run(

@@ -16,6 +16,10 @@ without values runs none of them. Results go to <out>/<frame>/data.json and <out
 checkpoints to <out>/<frame>/model<k>/, fitted baselines to <out>/<frame>/baselines/<key>.pt (all written
 atomically). A model run that exists with the same config and data is resumed, or loaded when finished.
 
+diversity: for trained checkpoints of models 1-4, the posterior mean's accuracy, the spread of --num-samples
+samples against the error per body part and the 90 % interval coverage, on the held-out split and on each
+--test-data set (--condition: q conditioned on the observed head and hands), into <out>/<frame>/diversity.json.
+
 report: the Markdown tables of everything under --out (printed), optionally written between the
 `<!-- BEGIN real_results ... -->` / `<!-- END real_results -->` markers of a docs file (--block NAME: the
 real_results:NAME markers), and a PNG figure.
@@ -103,6 +107,16 @@ def _common(q: argparse.ArgumentParser) -> None:
     q.add_argument("--progress", action="store_true", help="progress bars on stderr")
 
 
+def _test_data_option(q: argparse.ArgumentParser) -> None:
+    q.add_argument(
+        "--test-data",
+        nargs="*",
+        default=["cmu", "amass"],
+        metavar="SOURCE",
+        help="sources scored whole, every 64-frame window (default cmu amass; none when given alone)",
+    )
+
+
 def add_parser(subparsers) -> None:
     from hmdlib.experiments.real_study import BASELINE_SPECS, MODELS
 
@@ -111,13 +125,7 @@ def add_parser(subparsers) -> None:
 
     r = sub.add_parser("run", help="train models and baselines on --data, score them on the test sets")
     _common(r)
-    r.add_argument(
-        "--test-data",
-        nargs="*",
-        default=["cmu", "amass"],
-        metavar="SOURCE",
-        help="sources scored whole, every 64-frame window (default cmu amass; none when given alone)",
-    )
+    _test_data_option(r)
     r.add_argument(
         "--beta", type=_number_at_least(0.0), default=None, help="beta of every model (default 0.1)"
     )
@@ -160,6 +168,7 @@ def add_parser(subparsers) -> None:
 
     d = sub.add_parser("diversity", help="spread of samples vs error per body part, for checkpoints")
     _common(d)
+    _test_data_option(d)
     d.add_argument(
         "--checkpoints", nargs="+", required=True, metavar="NAME=PATH", help="trained models 1-4 to compare"
     )
@@ -210,6 +219,21 @@ def _data(options, progress: bool):
         raise ConfigError(f"--data: {exc}") from None
 
 
+def _test_sets(data, options, progress: bool):
+    """The held-out split and the --test-data sets, each described and every dropped file named."""
+    from hmdlib.experiments.real_study import study_test_sets
+
+    try:
+        sets = study_test_sets(data, options, progress)
+    except ConfigError as exc:
+        raise ConfigError(f"--test-data: {exc}") from None
+    for s in sets:
+        _log(s.describe())
+        for d in s.dropped:
+            _log(f"  dropped {d['path']}: {d['reason']}")
+    return sets
+
+
 def _log(message: str) -> None:
     print(message, flush=True)
 
@@ -217,7 +241,7 @@ def _log(message: str) -> None:
 def _run(args: argparse.Namespace) -> int:
     import torch
 
-    from hmdlib.experiments.real_study import run_study, study_test_sets
+    from hmdlib.experiments.real_study import run_study
 
     torch.set_num_threads(args.threads)
     options = _options(
@@ -235,14 +259,7 @@ def _run(args: argparse.Namespace) -> int:
     if not options.models and not options.baselines:
         raise ConfigError("--models and --baselines: both empty, nothing to run")
     data = _data(options, args.progress)
-    try:
-        sets = study_test_sets(data, options, args.progress)
-    except ConfigError as exc:
-        raise ConfigError(f"--test-data: {exc}") from None
-    for s in sets:
-        _log(s.describe())
-        for d in s.dropped:
-            _log(f"  dropped {d['path']}: {d['reason']}")
+    sets = _test_sets(data, options, args.progress)
     command = shlex.join(["hmd", *sys.argv[1:]]) if Path(sys.argv[0]).name == "hmd" else None
     run_study(options, args.out, data=data, test_sets=sets, progress=args.progress, log=_log, command=command)
     _log(f"wrote {args.out / options.frame}")
@@ -275,7 +292,7 @@ def _beta_check(args: argparse.Namespace) -> int:
 def _diversity(args: argparse.Namespace) -> int:
     import torch
 
-    from hmdlib.experiments.real_study import calibration_table, checkpoint_diversity
+    from hmdlib.experiments.real_study import calibration_table, checkpoint_diversity, coverage_table
 
     torch.set_num_threads(args.threads)
     checkpoints = {}
@@ -286,15 +303,25 @@ def _diversity(args: argparse.Namespace) -> int:
         if name in checkpoints:
             raise ConfigError(f"--checkpoints: the name {name!r} is given twice")
         checkpoints[name] = Path(path)
-    options = _options(args)
+    options = _options(args, test_data=tuple(str(s) for s in args.test_data))
     missing = [f"{n}={p}" for n, p in checkpoints.items() if not p.is_file()]
     if missing:
         raise ConfigError(f"--checkpoints: no such file: {', '.join(missing)}")
     data = _data(options, args.progress)
+    sets = _test_sets(data, options, args.progress)
     rows = checkpoint_diversity(
-        checkpoints, options, args.out, condition=args.condition, data=data, progress=args.progress, log=_log
+        checkpoints,
+        options,
+        args.out,
+        condition=args.condition,
+        data=data,
+        test_sets=sets,
+        progress=args.progress,
+        log=_log,
     )
     print(calibration_table(rows))
+    print()
+    print(coverage_table(rows))
     _log(f"wrote {args.out / options.frame / 'diversity.json'}")
     return 0
 

@@ -769,13 +769,15 @@ def checkpoint_diversity(
     *,
     condition: bool = False,
     data: PreparedData | None = None,
+    test_sets: Sequence[EvaluationSet] | None = None,
     progress: bool = False,
     log: Log = _nop,
 ) -> dict[str, dict]:
     """For each ``name -> checkpoint`` of a model 1-4: the metrics of its posterior mean on the held-out split
     (all frames) and :func:`sample_diversity` there (``condition``: q conditioned on the observed head and
-    hands, the row then named ``name+conditioned``). Rows accumulate in ``<out>/<frame>/diversity.json``
-    (written after each); returns all its rows."""
+    hands, the row then named ``name+conditioned``), and the same on every ``options.test_data`` set under
+    ``by_set`` (set name -> ``mpjpe_cm``, ``legs_cm``, ``windows`` and the diversity keys; the held-out split
+    first; test_sets: already prepared ones, as :func:`run_study`'s). Rows accumulate in ``<out>/<frame>/diversity.json`` (written after each); returns all its rows."""
     from hmdlib.errors import CheckpointError
     from hmdlib.training import load_checkpoint
 
@@ -797,18 +799,21 @@ def checkpoint_diversity(
         loaded[name] = (model, config, meta, path)
     if data is None:
         data = prepare_study_data(options, progress)
-    test = held_out_test_windows(data, name=options.train_name)
+    sets = list(test_sets) if test_sets is not None else study_test_sets(data, options, progress)
+    test = sets[0]
     path = _frame_dir(out, options.frame) / "diversity.json"
     rows: dict[str, dict] = _read_json(path) if path.is_file() else {}
     for name, (model, config, meta, checkpoint) in loaded.items():
-        (result,) = evaluate_method(model, test)
-        diversity = sample_diversity(
-            model,
-            test.windows,
-            options.num_samples,
-            torch.Generator().manual_seed(options.seed),
-            condition=condition,
-        )
+        generator = torch.Generator().manual_seed(options.seed)
+        by_set = {}
+        for s, r in zip(sets, evaluate_method(model, sets), strict=True):
+            by_set[s.name] = {
+                "mpjpe_cm": r.metrics["mpjpe_cm"],
+                "legs_cm": r.metrics["legs_position_error_cm"],
+                "windows": len(s),
+                **sample_diversity(model, s.windows, options.num_samples, generator, condition=condition),
+            }
+        result, diversity = by_set[test.name], dict(by_set[test.name])
         row_name = f"{name}+conditioned" if condition else name
         rows[row_name] = {
             "checkpoint": str(checkpoint),
@@ -818,14 +823,11 @@ def checkpoint_diversity(
             "likelihood": config.likelihood,
             "epochs": len(meta["history"]),
             "test_windows": len(test),
-            "mpjpe_cm": result.metrics["mpjpe_cm"],
-            "legs_cm": result.metrics["legs_position_error_cm"],
             **diversity,
+            "by_set": by_set,
         }
         atomic_write_json(path, rows, indent=1)
-        log(
-            f"{row_name}: MPJPE {result.metrics['mpjpe_cm']:.2f} cm, legs spread {diversity['legs_spread_cm']:.2f} cm"
-        )
+        log(f"{row_name}: MPJPE {result['mpjpe_cm']:.2f} cm, legs spread {diversity['legs_spread_cm']:.2f} cm")
     return rows
 
 
@@ -983,6 +985,43 @@ def calibration_table(rows: Mapping[str, dict]) -> str:
             "upper ratio",
             "legs rank corr.",
             "legs 90 % cover %",
+        ],
+        out,
+    )
+
+
+def coverage_table(rows: Mapping[str, dict]) -> str:
+    """Rows of :func:`checkpoint_diversity`, one line per row and test set: accuracy of the posterior mean, the
+    legs' spread against their error, and the 90 % interval coverage (legs, all joints; a calibrated sampler's
+    expectation last)."""
+    out = []
+    for name, r in rows.items():
+        for test, c in r.get("by_set", {}).items():
+            legs = c["spread_vs_error"]["legs"]
+            out.append(
+                [
+                    name,
+                    test,
+                    c["mpjpe_cm"],
+                    c["legs_cm"],
+                    f"{100 * legs['spread']:.2f} / {100 * legs['error']:.2f}",
+                    c["legs_interval_coverage_pct"],
+                    c["interval_coverage_pct"],
+                    c["interval_expected_coverage_pct"],
+                ]
+            )
+    if not out:
+        return "(no rows with per-set results)"
+    return markdown_table(
+        [
+            "model",
+            "test set",
+            "MPJPE cm",
+            "legs cm",
+            "legs spread / error cm",
+            "legs 90 % cover %",
+            "90 % cover %",
+            "calibrated %",
         ],
         out,
     )
