@@ -356,3 +356,14 @@ def test_the_mean_pose_reproduces_the_docs_on_real_data(shared_data, tmp_path):
     )
     assert (round(bandai["mpjpe_cm"], 2), round(bandai["legs_position_error_cm"], 2)) == (12.95, 13.82)
     assert (round(cmu["mpjpe_cm"], 2), round(cmu["legs_position_error_cm"], 2)) == (20.38, 30.52)
+
+
+def test_a_shipped_course_model_stands_in_for_a_checkpoint():
+    model, config, meta = rs._shipped_model("mv", "real_model4_matched_variance")
+    assert model.setting == 4 and config.setting == 4
+    assert config.objective == "matched_variance" and config.frame == "pelvis"
+    assert len(meta["history"]) == 15  # the manifest's training curve, one row per epoch
+    with pytest.raises(ConfigError, match=r"mv=course:real_nope: no shipped course VAE 'real_nope'"):
+        rs._shipped_model("mv", "real_nope")
+    with pytest.raises(ConfigError, match="no shipped course VAE 'real_mlp16'"):  # a baseline, not a VAE
+        rs._shipped_model("mlp", "real_mlp16")

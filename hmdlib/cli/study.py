@@ -170,7 +170,11 @@ def add_parser(subparsers) -> None:
     _common(d)
     _test_data_option(d)
     d.add_argument(
-        "--checkpoints", nargs="+", required=True, metavar="NAME=PATH", help="trained models 1-4 to compare"
+        "--checkpoints",
+        nargs="+",
+        required=True,
+        metavar="NAME=PATH",
+        help="trained models 1-4 to compare: checkpoint paths, or course:NAME for a shipped course model (course:real_model4)",
     )
     d.add_argument(
         "--condition",
@@ -292,7 +296,12 @@ def _beta_check(args: argparse.Namespace) -> int:
 def _diversity(args: argparse.Namespace) -> int:
     import torch
 
-    from hmdlib.experiments.real_study import calibration_table, checkpoint_diversity, coverage_table
+    from hmdlib.experiments.real_study import (
+        SHIPPED_PREFIX,
+        calibration_table,
+        checkpoint_diversity,
+        coverage_table,
+    )
 
     torch.set_num_threads(args.threads)
     checkpoints = {}
@@ -302,9 +311,9 @@ def _diversity(args: argparse.Namespace) -> int:
             raise ConfigError(f"--checkpoints: expected NAME=PATH, got {spec!r}")
         if name in checkpoints:
             raise ConfigError(f"--checkpoints: the name {name!r} is given twice")
-        checkpoints[name] = Path(path)
+        checkpoints[name] = path if path.startswith(SHIPPED_PREFIX) else Path(path)
     options = _options(args, test_data=tuple(str(s) for s in args.test_data))
-    missing = [f"{n}={p}" for n, p in checkpoints.items() if not p.is_file()]
+    missing = [f"{n}={p}" for n, p in checkpoints.items() if isinstance(p, Path) and not p.is_file()]
     if missing:
         raise ConfigError(f"--checkpoints: no such file: {', '.join(missing)}")
     data = _data(options, args.progress)

@@ -236,7 +236,9 @@ class StudyOptions:
             object.__setattr__(self, name, tuple(getattr(self, name)))
         object.__setattr__(self, "augment", check_levers(self.augment))
         if self.augment and "synthetic" in self.train_data:
-            raise ConfigError("augment: augments real training clips; the synthetic world has its own factors")
+            raise ConfigError(
+                "augment: augments real training clips; the synthetic world has its own factors"
+            )
         if not self.train_data:
             raise ConfigError("train_data: give at least one source (bandai, a folder, or synthetic)")
         if "synthetic" in self.train_data and len(self.train_data) > 1:
@@ -309,7 +311,9 @@ def study_config(
     if list(train_data) == ["synthetic"]:
         values.update(data_source="synthetic", data_minutes=float(synthetic_minutes))
     else:
-        values.update(data_source="real", data_paths=tuple(str(p) for p in train_data), augment=tuple(augment))
+        values.update(
+            data_source="real", data_paths=tuple(str(p) for p in train_data), augment=tuple(augment)
+        )
     for name, value in (("beta", beta), ("max_epochs", max_epochs), ("patience", patience)):
         if value is not None:
             values[name] = value
@@ -762,6 +766,25 @@ def beta_check(
     return payload
 
 
+SHIPPED_PREFIX = "course:"
+"""A checkpoint given as ``course:NAME`` is the shipped course model NAME (e.g. ``course:real_model4``)."""
+
+
+def _shipped_model(name: str, run: str):
+    """A shipped course VAE as ``load_checkpoint`` returns a checkpoint: (model, config, {"history": ...})."""
+    from hmdlib.course import course_runs, load_course_model, read_manifest, real_models_dir
+
+    runs = course_runs()
+    if run not in runs or runs[run].kind != "vae":
+        vaes = ", ".join(k for k, r in runs.items() if r.kind == "vae")
+        raise ConfigError(
+            f"checkpoint {name}={SHIPPED_PREFIX}{run}: no shipped course VAE {run!r}; choose from {vaes}"
+        )
+    manifest = read_manifest(run, real_models_dir() if runs[run].real else None)
+    config = RunConfig.from_dict(manifest["config"], origin=f"course model {run!r}")
+    return load_course_model(run), config, {"history": manifest["history"]}
+
+
 def checkpoint_diversity(
     checkpoints: Mapping[str, str | Path],
     options: StudyOptions,
@@ -773,7 +796,7 @@ def checkpoint_diversity(
     progress: bool = False,
     log: Log = _nop,
 ) -> dict[str, dict]:
-    """For each ``name -> checkpoint`` of a model 1-4: the metrics of its posterior mean on the held-out split
+    """For each ``name -> checkpoint`` of a model 1-4 (a path, or ``course:NAME`` for a shipped course model): the metrics of its posterior mean on the held-out split
     (all frames) and :func:`sample_diversity` there (``condition``: q conditioned on the observed head and
     hands, the row then named ``name+conditioned``), and the same on every ``options.test_data`` set under
     ``by_set`` (set name -> ``mpjpe_cm``, ``legs_cm``, ``windows`` and the diversity keys; the held-out split
@@ -787,9 +810,12 @@ def checkpoint_diversity(
         raise ConfigError(f"num_samples: the spread needs at least 2 samples, got {options.num_samples}")
     loaded = {}
     for name, path in checkpoints.items():
-        if not Path(path).is_file():
+        if str(path).startswith(SHIPPED_PREFIX):
+            model, config, meta = _shipped_model(name, str(path)[len(SHIPPED_PREFIX) :])
+        elif not Path(path).is_file():
             raise CheckpointError(f"checkpoint {name}={path} does not exist")
-        model, config, meta = load_checkpoint(path)
+        else:
+            model, config, meta = load_checkpoint(path)
         if model.setting == 0:
             raise ConfigError(f"checkpoint {name}={path} is a model-0 checkpoint (no headset input)")
         if config.frame != options.frame:
@@ -827,7 +853,9 @@ def checkpoint_diversity(
             "by_set": by_set,
         }
         atomic_write_json(path, rows, indent=1)
-        log(f"{row_name}: MPJPE {result['mpjpe_cm']:.2f} cm, legs spread {diversity['legs_spread_cm']:.2f} cm")
+        log(
+            f"{row_name}: MPJPE {result['mpjpe_cm']:.2f} cm, legs spread {diversity['legs_spread_cm']:.2f} cm"
+        )
     return rows
 
 
