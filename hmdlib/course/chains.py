@@ -51,6 +51,7 @@ from hmdlib.course.shipped import (
 from hmdlib.data.preprocess import canonical_transforms
 from hmdlib.data.synthetic import ACTIVITY_NAMES
 from hmdlib.errors import ConfigError
+from hmdlib.evaluation.ambiguity import ankle_gap
 from hmdlib.inference import (
     HeadHandsLatentPosterior,
     MCMCResult,
@@ -146,7 +147,7 @@ def mcmc_inputs(data) -> dict[str, MCMCInput]:
     everything = test.batch(torch.arange(len(test)))
     activity = everything.factors["activity"]
     positions = everything.global_poses[..., :3, 3]
-    foot_gap = (positions[..., 7, 1] - positions[..., 8, 1]).abs()
+    foot_gap = ankle_gap(positions).abs()
     has_history = torch.arange(test.length) >= 15
 
     def pick(mask, score) -> tuple[int, int]:

@@ -12,6 +12,10 @@ distance ``d(x, A) = mean_{j in legs} ||p_j(x) - p_j(A)||``:
   RMS distance between the two.
 
 Means over frames are returned as floats with the per-frame arrays.
+
+:func:`ankle_gap`, the left minus the right ankle height, is the kick's interpretable quantity: the world's two
+kicking bodies have gaps of about +-30 cm, one body with both feet down a gap near 0. Its sign alone is not a
+choice of leg: a pose distribution centred on an even stance has either ankle a little higher half the time.
 """
 
 from __future__ import annotations
@@ -19,8 +23,22 @@ from __future__ import annotations
 import torch
 
 from hmdlib.skeleton import LEGS
+from hmdlib.skeleton.smpl22 import LEFT_ANKLE, RIGHT_ANKLE
 
-__all__ = ["score_alternatives"]
+__all__ = ["ankle_gap", "score_alternatives"]
+
+
+def ankle_gap(poses: torch.Tensor) -> torch.Tensor:
+    """Left minus right ankle height (m; the skeleton's y axis is up).
+
+    poses: shape=[..., 22, 4, 4] global poses (or joint positions [..., 22, 3]). Returns shape=[...].
+    """
+    if poses.dim() < 2 or not (poses.shape[-3:] == (22, 4, 4) or poses.shape[-2:] == (22, 3)):
+        raise ValueError(
+            f"poses [..., 22, 4, 4] or positions [..., 22, 3] expected, got {tuple(poses.shape)}"
+        )
+    y = poses[..., 1, 3] if poses.shape[-2:] == (4, 4) else poses[..., 1]  # [..., 22]
+    return y[..., LEFT_ANKLE] - y[..., RIGHT_ANKLE]
 
 
 def _legs(x: torch.Tensor) -> torch.Tensor:
