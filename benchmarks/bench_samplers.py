@@ -11,7 +11,8 @@ d = 30 (the paper's middle size), trained here on the synthetic world by ``train
 run trains them (about a minute each on one core), later runs load them.
 
 Frames (test split, pelvis frame): *kick*, a kick with the acting foot about 30 cm above the other (the
-head and hands do not tell which leg kicks: the posterior has two peaks), and *determined*, a reach with
+head and hands do not tell which leg kicks: in the world two bodies, the left or the right foot up), and
+*determined*, a reach with
 both feet on the floor (the legs follow from the head and hands). The target is
 ``HeadHandsLatentPosterior`` (prior times the SE(3) likelihood of head and hands, s1 = 2 cm, s2 = 0.1 rad).
 
@@ -24,12 +25,16 @@ Printed, per d and frame:
    ``--speed-only`` prints only this.
 2. emcee (W = 2d + 2 walkers from q), HMC and NUTS (4 chains from q, step size and diagonal mass matrix
    adapted): ArviZ's rank-normalised R-hat (max over z), bulk ESS (min over z), ESS per second and per
-   target evaluation (emcee: log-density rows; HMC/NUTS: gradient evaluations), divergences, and how many
-   chains (emcee: walkers) visit both kicking legs (at least 5 % of their draws with each ankle higher).
-3. The remedy for the two peaks, measured on the kick: (a) self-normalised importance sampling from q
-   widened 1.5x (``log w = log p(z, x) - log q'(z)``), its Kish ESS and P(left leg kicks) with its standard
-   error; (b) NUTS chains started in both peaks (half from q draws with the left ankle higher, half with
-   the right), R-hat within each peak, and the mixture weight of the peaks taken from (a).
+   target evaluation (emcee: log-density rows; HMC/NUTS: gradient evaluations), divergences, the share of
+   all draws with the left / right foot up by ``LIFT_CM`` (15 cm, half the kick's 30) and how many chains
+   (emcee: walkers) visit both kicking legs (at least 5 % of their draws with each foot up by that much).
+   The sign of the ankle gap is not a kick: a posterior with one peak at an even stance has either ankle
+   a little higher half the time.
+3. The remedies for two peaks, measured on the kick: (a) self-normalised importance sampling from q
+   widened 1.5x (``log w = log p(z, x) - log q'(z)``), its Kish ESS and P(left foot up), P(right foot up)
+   with their standard errors; (b) NUTS chains started in both kicks (half at latents whose decoded left
+   foot is up, half the right, taken from q's draws or, where q has none, from 20,000 prior draws), the
+   share of each chain's draws still with a foot up, R-hat within each start group.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ import torch
 
 from hmdlib.data import canonical_transforms, default_cache_dir, prepare_synthetic
 from hmdlib.data.synthetic import ACTIVITY_NAMES
+from hmdlib.evaluation.ambiguity import ankle_gap
 from hmdlib.inference import (
     HeadHandsLatentPosterior,
     arviz_diagnostics,
@@ -56,7 +62,7 @@ from hmdlib.models.predict import frame_canonical_inputs
 from hmdlib.skeleton import HEAD_AND_HANDS
 from hmdlib.training import RunConfig, train_or_load
 
-LEFT_ANKLE, RIGHT_ANKLE = 7, 8
+LIFT_CM = 15.0  # a foot "up": half the kick's 30 cm ankle gap
 
 
 def train_model(data, d: int, minutes: float, epochs: int, cache: Path):
@@ -91,7 +97,7 @@ def pick_frames(data):
     test = data.test
     everything = test.batch(torch.arange(len(test)))
     activity, positions = everything.factors["activity"], everything.global_poses[..., :3, 3]
-    foot_gap = (positions[..., LEFT_ANKLE, 1] - positions[..., RIGHT_ANKLE, 1]).abs()
+    foot_gap = ankle_gap(positions).abs()
     hands_below_head = positions[..., 15, 1] - positions[..., 20:22, 1].max(-1).values
     has_history = torch.arange(test.length) >= 15
 
@@ -121,24 +127,27 @@ def q_at(model, data, w: int, t: int) -> torch.distributions.Normal:
     return torch.distributions.Normal(q.loc[0].double(), q.scale[0].double())
 
 
-def left_higher(model, z: np.ndarray) -> np.ndarray:
-    """(..., d) -> (...) bool: the left ankle above the right one in the decoded pose."""
+def ankle_gap_cm(model, z: np.ndarray) -> np.ndarray:
+    """(..., d) -> (...): left minus right ankle height of the decoded pose, cm."""
     flat = torch.as_tensor(z.reshape(-1, z.shape[-1]), dtype=torch.float32)
     with torch.no_grad():
-        y = torch.cat([model.decode(part)[:, [LEFT_ANKLE, RIGHT_ANKLE], 1, 3] for part in flat.split(4096)])
-    return (y[:, 0] > y[:, 1]).numpy().reshape(z.shape[:-1])
+        gap = torch.cat([ankle_gap(model.decode(part)) for part in flat.split(4096)])
+    return (100 * gap).double().numpy().reshape(z.shape[:-1])
 
 
-def both_legs(model, result) -> tuple[int, int]:
-    kept = result.kept_chains()  # (W, n, d)
-    frac = left_higher(model, kept).mean(axis=1)
-    return int(np.sum((frac >= 0.05) & (frac <= 0.95))), kept.shape[0]
+def both_legs(model, result) -> tuple[int, int, float, float]:
+    """Chains with >= 5 % of their draws with each foot up by LIFT_CM, the chain count, and the share of all
+    draws with the left / right foot up."""
+    gap = ankle_gap_cm(model, result.kept_chains())  # (W, n)
+    left, right = gap > LIFT_CM, gap < -LIFT_CM
+    visits = int(np.sum((left.mean(axis=1) >= 0.05) & (right.mean(axis=1) >= 0.05)))
+    return visits, gap.shape[0], float(left.mean()), float(right.mean())
 
 
 def summary(name, result, seconds, model, evaluations):
     diag = result.diagnostics()
     ess = float(np.min(diag["ess_bulk"]))
-    visits, chains = both_legs(model, result)
+    visits, chains, up_left, up_right = both_legs(model, result)
     div = (
         int(result.sample_stats["diverging"][result.burn_in :].sum())
         if "diverging" in result.sample_stats
@@ -147,7 +156,7 @@ def summary(name, result, seconds, model, evaluations):
     print(
         f"  {name:14s} {seconds:7.1f} s {evaluations:9d} evals  R-hat {np.max(diag['rhat']):6.3f}  "
         f"ESS {ess:7.1f}  ESS/s {ess / seconds:7.2f}  ESS/1000 evals {1000 * ess / evaluations:7.3f}  "
-        f"divergent {div:4d}  both legs {visits}/{chains}"
+        f"divergent {div:4d}  foot up L/R {100 * up_left:.1f}/{100 * up_right:.1f} %  both legs {visits}/{chains}"
     )
     return diag
 
@@ -176,11 +185,13 @@ def importance_resampling(model, posterior, q, num: int, widen: float, generator
     w = np.exp(log_w - log_w.max())
     w /= w.sum()
     kish = 1.0 / np.sum(w**2)
-    left = left_higher(model, z.numpy())
-    p_left = float(np.sum(w * left))
-    # delta-method standard error of a self-normalised estimate: sqrt(sum w^2 (f - p)^2)
-    se = float(np.sqrt(np.sum(w**2 * (left - p_left) ** 2)))
-    return z.numpy(), w, kish, p_left, se, left
+    gap = ankle_gap_cm(model, z.numpy())
+    estimates = []
+    for up in (gap > LIFT_CM, gap < -LIFT_CM):  # left foot up, right foot up
+        p = float(np.sum(w * up))
+        # delta-method standard error of a self-normalised estimate: sqrt(sum w^2 (f - p)^2)
+        estimates.append((p, float(np.sqrt(np.sum(w**2 * (up - p) ** 2)))))
+    return kish, estimates
 
 
 def main():
@@ -273,38 +284,54 @@ def main():
             if name != "kick":
                 continue
             t0 = time.perf_counter()
-            z_is, w_is, kish, p_left, se, left_is = importance_resampling(model, posterior, q, 4000, 1.5, gen)
+            kish, ((p_left, se_left), (p_right, se_right)) = importance_resampling(
+                model, posterior, q, 4000, 1.5, gen
+            )
+            q_gap = ankle_gap_cm(model, q_draws)
             print(
                 f"  remedy (a) importance sampling from q x1.5, 4000 draws: {time.perf_counter() - t0:.1f} s, "
-                f"Kish ESS {kish:.1f}, P(left ankle higher) = {p_left:.3f} +- {se:.3f}; q's own draws: "
-                f"{left_higher(model, q_draws).mean():.3f}"
+                f"Kish ESS {kish:.1f}, P(left foot up) = {p_left:.3f} +- {se_left:.3f}, P(right foot up) = "
+                f"{p_right:.3f} +- {se_right:.3f}; q's own draws: ankle gap {np.median(q_gap):+.1f} cm (median), "
+                f"a foot up in {100 * (np.abs(q_gap) > LIFT_CM).mean():.1f} %"
             )
-            q_left = left_higher(model, q_draws)
-            if q_left.sum() < chains // 2 or (~q_left).sum() < chains // 2:
+            pool, source = q_draws, "q's 512 draws"
+            gap = q_gap
+            if min((gap > LIFT_CM).sum(), (gap < -LIFT_CM).sum()) < chains // 2:
+                pool = torch.randn(20000, d, generator=gen, dtype=torch.float64).numpy()
+                source = "20,000 prior draws"
+                gap = ankle_gap_cm(model, pool)
+            left_up, right_up = pool[gap > LIFT_CM], pool[gap < -LIFT_CM]
+            if min(len(left_up), len(right_up)) < chains // 2:
                 print(
-                    f"  remedy (b) skipped: q's 512 draws hold {int(q_left.sum())} with the left ankle higher"
+                    f"  remedy (b) skipped: {source} hold {len(left_up)} with the left foot up by {LIFT_CM:.0f} cm "
+                    f"and {len(right_up)} with the right"
                 )
                 continue
             both = np.concatenate(
                 [
-                    initial_from_samples(q_draws[q_left], chains // 2, np.random.default_rng(2)),
-                    initial_from_samples(q_draws[~q_left], chains // 2, np.random.default_rng(3)),
+                    initial_from_samples(left_up, chains // 2, np.random.default_rng(2)),
+                    initial_from_samples(right_up, chains // 2, np.random.default_rng(3)),
                 ]
             )
             t0 = time.perf_counter()
             r = run_hmc(posterior, both, hmc_samples, hmc_warmup, kernel="nuts", seed=1, max_tree_depth=depth)
             seconds = time.perf_counter() - t0
             kept = r.kept_chains()
-            frac = left_higher(model, kept).mean(axis=1)
+            kept_gap = ankle_gap_cm(model, kept)
+            up = [
+                f"{a:.2f}/{b:.2f}"
+                for a, b in zip((kept_gap > LIFT_CM).mean(1), (kept_gap < -LIFT_CM).mean(1), strict=True)
+            ]
             half = chains // 2
             within = [
                 float(np.max(arviz_diagnostics(kept[g])["rhat"])) for g in (slice(0, half), slice(half, None))
             ]
             print(
-                f"  remedy (b) NUTS, {chains // 2} chains started in each peak: {seconds:.1f} s, fraction left "
-                f"per chain {np.round(frac, 2).tolist()}, R-hat all chains {np.max(r.diagnostics()['rhat']):.3f}, "
-                f"within the left / right peak {within[0]:.3f} / {within[1]:.3f}; mixture weights from (a): "
-                f"{p_left:.3f} / {1 - p_left:.3f}"
+                f"  remedy (b) NUTS, {half} chains started with each foot up (from {source}): {seconds:.1f} s; "
+                f"share of draws with the left / right foot up per chain "
+                f"{up}, "
+                f"median gap per chain {np.round(np.median(kept_gap, axis=1), 1).tolist()} cm, R-hat all chains "
+                f"{np.max(r.diagnostics()['rhat']):.3f}, within the left / right start {within[0]:.3f} / {within[1]:.3f}"
             )
 
 
