@@ -243,7 +243,9 @@ def test_tiny_run_writes_results_equal_to_hmd_evaluate_and_report_fills_the_bloc
     code, printed, _ = _run(argv, capsys)
     text = doc.read_text(encoding="utf-8")
     assert code == 0 and text.startswith(f"intro\n\n{begin}\n") and text.endswith(f"\n{end}\noutro ü\n")
-    assert "STALE BLOCK" not in text and "model 2 (head+hands, 16 frames)" in text and "8-NN, no history" in text
+    assert (
+        "STALE BLOCK" not in text and "model 2 (head+hands, 16 frames)" in text and "8-NN, no history" in text
+    )
     assert "### pelvis frame, test on synthetic (" in text and f"test on {clips} (" in text
     assert "| ground truth |" in text and figure.stat().st_size > 1000
     # coverage beside each accuracy table: a filled cell for the sampled models, empty for the baselines
@@ -253,7 +255,9 @@ def test_tiny_run_writes_results_equal_to_hmd_evaluate_and_report_fills_the_bloc
     cover = methods["model4"]["diversity_by_set"][str(clips)]["interval_coverage_pct"]
     row = next(line for line in clips_table.splitlines() if line.startswith("| model 4 "))
     assert row.endswith(f" {cover:.2f} |")
-    assert next(line for line in clips_table.splitlines() if line.startswith("| mean pose ")).endswith("| | |")
+    assert next(line for line in clips_table.splitlines() if line.startswith("| mean pose ")).endswith(
+        "| | |"
+    )
     assert "against 50.0 % for a calibrated sampler" in clips_table
     block = text.split(begin)[1].split(end)[0].strip()
     assert block in printed
@@ -290,7 +294,15 @@ def test_tiny_run_writes_results_equal_to_hmd_evaluate_and_report_fills_the_bloc
     plain, conditioned = (rows[k]["spread_vs_error"]["head_and_hands"] for k in ("m4", "m4+conditioned"))
     assert conditioned["error"] < plain["error"]  # the conditioned mean fits the observed joints better
     code, _, err = _run(
-        ["study", "diversity", *base, "--checkpoints", f"m0={folder / 'model0' / 'checkpoint.pt'}"], capsys
+        [
+            "study",
+            "diversity",
+            *base,
+            "--test-data",
+            "--checkpoints",
+            f"m0={folder / 'model0' / 'checkpoint.pt'}",
+        ],
+        capsys,
     )
     assert code == 2 and "model-0 checkpoint" in err
 
