@@ -81,7 +81,7 @@ def _common(q: argparse.ArgumentParser) -> None:
         nargs="+",
         default=[],
         metavar="LEVER",
-        help="augment the training clips: mirror, speed:S (0.5..2), height:DY (m); one copy per lever",
+        help="augment the training clips: mirror, speed:S (0.5..2), height:DY (m), one copy per lever; synthetic:M mixes in M minutes of the synthetic world",
     )
     q.add_argument(
         "--out", type=Path, default=Path("runs/real"), help="results and checkpoints (default runs/real)"

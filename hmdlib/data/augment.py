@@ -14,6 +14,9 @@ training). Levers are named by strings, so that configs and the command line can
                    and a linear root (:func:`hmdlib.data.resample.resample`).
 ``"height:DY"``    the whole body DY metres higher (|DY| <= 0.3): what a floor calibrated off by DY gives a
                    headset (the canonical frames keep the height, docs/data.md).
+``"synthetic:M"``  not a copy: M minutes (0 < M <= 240) of the embedded synthetic world
+                   (:func:`hmdlib.data.synthetic.generate_dataset`, seed 0) mixed into the training clips,
+                   tagged dataset ``"synthetic"``, their latent factors dropped (:func:`mixed_in`).
 =================  ====================================================================================
 
 A copy is named ``<clip>~<lever>`` (``walk_001~mirror``). Bone-length scaling is not a lever here: the
@@ -33,7 +36,16 @@ from hmdlib.data.motion import MotionSequence
 from hmdlib.data.resample import resample
 from hmdlib.errors import ConfigError
 
-__all__ = ["MIRROR_PERMUTATION", "augment", "check_levers", "mirror", "offset_height", "change_speed"]
+__all__ = [
+    "MIRROR_PERMUTATION",
+    "augment",
+    "check_levers",
+    "copy_levers",
+    "mirror",
+    "mixed_in",
+    "offset_height",
+    "change_speed",
+]
 
 MIRROR_PERMUTATION = (0, 2, 1, 3, 5, 4, 6, 8, 7, 9, 11, 10, 12, 14, 13, 15, 17, 16, 19, 18, 21, 20)
 """SMPL-22 joint j's mirror joint: left and right hips, knees, ankles, feet, collars, shoulders, elbows,
@@ -41,6 +53,8 @@ wrists swapped; the spine, neck and head are their own."""
 
 SPEED_RANGE = (0.5, 2.0)
 HEIGHT_LIMIT = 0.3
+SYNTHETIC_MINUTES_LIMIT = 240.0
+MIX_DATASET = "synthetic"
 _MIRROR = torch.diag(torch.tensor([-1.0, 1.0, 1.0]))
 
 
@@ -96,8 +110,19 @@ def _parse(lever: str):
         if not (math.isfinite(number) and abs(number) <= HEIGHT_LIMIT):
             raise ConfigError(f"augment: {lever!r}: height offset must be within +-{HEIGHT_LIMIT} m")
         return lambda s: offset_height(s, number)
+    if name == "synthetic" and value:
+        try:
+            minutes = float(value)
+        except ValueError:
+            raise ConfigError(f"augment: {lever!r}: {value!r} is not a number of minutes") from None
+        if not (math.isfinite(minutes) and 0 < minutes <= SYNTHETIC_MINUTES_LIMIT):
+            raise ConfigError(
+                f"augment: {lever!r}: synthetic minutes must be within 0..{SYNTHETIC_MINUTES_LIMIT:g} (exclusive of 0)"
+            )
+        return minutes
     raise ConfigError(
-        f"augment: unknown lever {lever!r}; use 'mirror', 'speed:S' (0.5..2) or 'height:DY' (metres, |DY| <= 0.3)"
+        f"augment: unknown lever {lever!r}; use 'mirror', 'speed:S' (0.5..2), 'height:DY' (metres, |DY| <= 0.3) "
+        "or 'synthetic:M' (minutes, 0 < M <= 240)"
     )
 
 
@@ -114,9 +139,30 @@ def check_levers(levers: Sequence[str]) -> tuple[str, ...]:
     return levers
 
 
+def copy_levers(levers: Sequence[str]) -> tuple[str, ...]:
+    """The levers that make one copy of every training clip (all but ``synthetic:M``), in order."""
+    return tuple(lever for lever in check_levers(levers) if callable(_parse(lever)))
+
+
+def mixed_in(levers: Sequence[str]) -> list[MotionSequence]:
+    """The training motion the ``synthetic:M`` levers add: M minutes of the synthetic world per lever (seed 0,
+    its sequences named ``synthetic_0_<i>``), the latent factors dropped (a real set has none to match)."""
+    from hmdlib.data.synthetic import generate_dataset
+
+    out = []
+    for lever in check_levers(levers):
+        minutes = _parse(lever)
+        if callable(minutes):
+            continue
+        for s in generate_dataset(minutes=minutes, seed=0):
+            out.append(dataclasses.replace(s, name=f"{s.name}~{lever}", factors={}))
+    return out
+
+
 def augment(sequences: Sequence[MotionSequence], levers: Sequence[str]) -> list[MotionSequence]:
-    """One copy of every sequence per lever, in lever order (the originals are not included)."""
-    makers = [_parse(lever) for lever in check_levers(levers)]
+    """One copy of every sequence per copy lever, in lever order (the originals are not included; the
+    ``synthetic:M`` levers copy nothing, :func:`mixed_in` makes their motion)."""
+    makers = [_parse(lever) for lever in copy_levers(levers)]
     with_factors = [s.name for s in sequences if s.factors]
     if makers and with_factors:  # a mirrored kick would keep its acting leg's label: refuse, not mislabel
         raise ConfigError(

@@ -24,8 +24,8 @@ import torch
 
 import hmdlib
 from hmdlib.data import cache
+from hmdlib.data.augment import MIX_DATASET, check_levers, copy_levers, mixed_in
 from hmdlib.data.augment import augment as augment_sequences
-from hmdlib.data.augment import check_levers
 from hmdlib.data.motion import SOURCE_FPS_RANGE, MotionSequence, Provenance, check_source_fps
 from hmdlib.data.preprocess import (
     PREPROCESS_VERSION,
@@ -186,7 +186,8 @@ def prepare_sequences(
     dataset (``datasets``, default ``provenance.dataset``), window (train/validation ``train_length``, test
     ``test_length``, ``stride``) in the canonical ``frame``. ``augment``: levers of
     :mod:`hmdlib.data.augment` (``"mirror"``, ``"speed:1.25"``, ...), each adding one copy of every *training*
-    clip to the training windows (never to validation or test; listed in ``manifest["augment"]``).
+    clip to the training windows (never to validation or test; listed in ``manifest["augment"]``);
+    ``"synthetic:M"`` adds M minutes of the synthetic world to them instead (dataset tag ``"synthetic"``).
     Raises :class:`MotionDataError` when there are no sequences, a frame rate is outside
     :data:`SOURCE_FPS_RANGE`, or none is long enough (naming every clip and its length),
     :class:`ConfigError` for an unknown ``frame`` or bad lengths.
@@ -250,13 +251,16 @@ def prepare_sequences(
         )
     fps = float(np.median([r.fps for r in kept]))
 
-    windows = {}
+    windows, added = {}, 0
     for name in SPLITS:
         members = [i for i, sp in enumerate(splits) if sp == name]
         clips, tags = [kept[i] for i in members], [kept_datasets[i] for i in members]
         if name == "train" and levers:
             copies = augment_sequences(clips, levers)
-            clips, tags = clips + copies, tags + tags * len(levers)
+            extra = [resample(m, target_fps) for m in mixed_in(levers)]
+            added = len(copies) + len(extra)
+            clips = clips + copies + extra
+            tags = tags + tags * len(copy_levers(levers)) + [MIX_DATASET] * len(extra)
         windows[name] = MotionWindows.from_sequences(
             clips,
             length=test_length if name == "test" else train_length,
@@ -293,13 +297,17 @@ def prepare_sequences(
         "log": log,
     }
     if levers:  # only then: the manifests (and hashes) of unaugmented data stay what they were
-        manifest["augment"] = {"levers": list(levers), "train_clips_added": len(levers) * splits.count("train")}
+        manifest["augment"] = {
+            "levers": list(levers),
+            "train_clips_added": added,
+        }
     return PreparedData(**windows, manifest=manifest, manifest_hash=_manifest_hash(manifest))
 
 
 def _counts(records: list[dict], dropped: list[dict], windows: dict[str, MotionWindows]) -> dict:
     """Per dataset and in total: sequences (in, dropped, per split), frames and windows per split."""
-    names = sorted({r["dataset"] for r in records} | {d["dataset"] for d in dropped})
+    mixed_in_only = {d for w in windows.values() for d in w.sequence_datasets}  # e.g. "synthetic" (augment)
+    names = sorted({r["dataset"] for r in records} | {d["dataset"] for d in dropped} | mixed_in_only)
     per: dict[str, dict] = {}
     for d in names + ["total"]:
         per[d] = {
@@ -589,7 +597,7 @@ def prepare_real(
         "code": cache.code_fingerprint(_CORE_MODULES + _REAL_MODULES),
     }
     if levers:  # only then, so that the cache entries of unaugmented data keep their keys
-        spec["augment"] = [list(levers), cache.code_fingerprint(("hmdlib.data.augment",))]
+        spec["augment"] = [list(levers), cache.code_fingerprint(("hmdlib.data.augment", *_SYNTHETIC_MODULES))]
 
     def build() -> PreparedData:
         sequences, skipped = _load_all(files, dataset, workers, progress)

@@ -8,7 +8,16 @@ import dataclasses
 import pytest
 import torch
 
-from hmdlib.data.augment import MIRROR_PERMUTATION, augment, change_speed, check_levers, mirror, offset_height
+from hmdlib.data.augment import (
+    MIRROR_PERMUTATION,
+    augment,
+    change_speed,
+    check_levers,
+    copy_levers,
+    mirror,
+    mixed_in,
+    offset_height,
+)
 from hmdlib.data.datasets import prepare_sequences
 from hmdlib.errors import ConfigError
 from hmdlib.skeleton import JOINT_NAMES, Skeleton
@@ -58,7 +67,9 @@ def test_mirror_on_the_mean_skeleton_is_within_its_asymmetry_and_twice_is_the_id
     perm = list(MIRROR_PERMUTATION)
     offsets = Skeleton.smpl_mean().offsets.double()
     asymmetry = float((offsets - offsets[perm] @ M).norm(dim=-1).max())  # 1.1 cm per bone
-    error = (mirror(clip).joint_positions().double() - clip.joint_positions().double()[:, perm] @ M).norm(dim=-1)
+    error = (mirror(clip).joint_positions().double() - clip.joint_positions().double()[:, perm] @ M).norm(
+        dim=-1
+    )
     assert 0 < float(error.max()) < 6 * asymmetry  # up to six bones from the pelvis to a wrist
     twice = mirror(mirror(clip))
     assert torch.allclose(twice.local_rotations, clip.local_rotations, atol=1e-6)
@@ -115,7 +126,10 @@ def test_prepare_sequences_augments_the_training_clips_only():
     mirrored = [n for n in augmented.train.sequence_names if n.endswith("~mirror")]
     assert len(mirrored) == len(train_names)
     assert not set(plain.test.sequence_names) & {n.split("~")[0] for n in augmented.train.sequence_names}
-    assert augmented.manifest["augment"] == {"levers": ["mirror", "speed:1.25"], "train_clips_added": 2 * len(train_names)}
+    assert augmented.manifest["augment"] == {
+        "levers": ["mirror", "speed:1.25"],
+        "train_clips_added": 2 * len(train_names),
+    }
     assert "augment" not in plain.manifest and augmented.manifest_hash != plain.manifest_hash
     assert prepare_sequences(clips).manifest_hash == plain.manifest_hash
 
@@ -166,3 +180,36 @@ def test_prepare_real_augments_bvh_training_clips_and_caches_them_apart(shared_d
     assert torch.equal(mirrored.test.global_poses, plain.test.global_poses)
     assert prepare_real(clips, cache_dir=tmp_path, augment=["mirror"]).from_cache
     assert prepare_real(clips, cache_dir=tmp_path).manifest_hash == plain.manifest_hash
+
+
+def test_synthetic_minutes_are_mixed_into_training_only_without_factors():
+    clips = [dataclasses.replace(s, factors={}) for s in toy_dataset([100 + 5 * i for i in range(40)])]
+    plain = prepare_sequences(clips)
+    mixed = prepare_sequences(clips, augment=["mirror", "synthetic:1"])
+    for split in ("test", "validation"):
+        assert torch.equal(mixed.split(split).global_poses, plain.split(split).global_poses)
+    added = [n for n in mixed.train.sequence_names if n.endswith("~synthetic:1")]
+    assert added and all(n.startswith("synthetic_0_") for n in added)
+    assert {mixed.train.sequence_datasets[mixed.train.sequence_names.index(n)] for n in added} == {
+        "synthetic"
+    }
+    frames = sum(s.num_frames for s in mixed_in(["synthetic:1"]))
+    assert abs(frames / 30.0 - 60.0) < 1.0  # one minute at 30 Hz
+    assert all(not s.factors for s in mixed_in(["synthetic:1"]))
+    train_names = set(plain.train.sequence_names)
+    assert mixed.manifest["augment"]["train_clips_added"] == len(train_names) + len(added)
+    assert copy_levers(["mirror", "synthetic:1", "speed:0.8"]) == ("mirror", "speed:0.8")
+    assert augment(clips[:2], ["synthetic:1"]) == []  # it copies nothing
+
+
+@pytest.mark.parametrize(
+    "lever, message",
+    [
+        ("synthetic:0", "synthetic minutes must be within"),
+        ("synthetic:500", "within 0..240"),
+        ("synthetic:x", "'x' is not a number"),
+    ],
+)
+def test_bad_synthetic_minutes_are_named(lever, message):
+    with pytest.raises(ConfigError, match=message):
+        check_levers([lever])
