@@ -19,6 +19,6 @@ def test_ankle_gap_is_left_minus_right_height_for_poses_and_positions():
 
 def test_ankle_gap_of_the_rest_pose_is_zero_and_bad_shapes_are_named():
     rest = forward_kinematics(torch.eye(3).expand(22, 3, 3))
-    assert abs(float(ankle_gap(rest))) < 0.01  # the SMPL mean skeleton stands with its feet level (within mm)
+    assert abs(float(ankle_gap(rest))) < 0.01  # the SMPL mean skeleton stands with its feet level (within a centimetre)
     with pytest.raises(ValueError, match=r"got \(4, 21, 4, 4\)"):
         ankle_gap(torch.zeros(4, 21, 4, 4))
