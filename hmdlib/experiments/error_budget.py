@@ -56,6 +56,7 @@ import torch
 
 from hmdlib.atomic_write import atomic_write_json
 from hmdlib.data.bvh_parser import bvh_forward_kinematics, parse_bvh
+from hmdlib.data.datasets import discover_sources
 from hmdlib.data.motion import MotionSequence
 from hmdlib.data.preprocess import (
     STRIDE,
@@ -199,16 +200,9 @@ def load_budget_clips(
     torso: str = "natural",
     min_frames: int = TEST_LENGTH,
 ) -> list[BudgetClip]:
-    """Every clip of ``paths`` (files, or folders searched recursively for ``*.bvh``) at least ``min_frames`` long (the
-    project keeps clips of >= 64 frames), sorted by name."""
-    files: list[Path] = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            files += sorted(p.rglob("*.bvh"))
-        elif p.is_file():
-            files.append(p)
-        else:
-            raise MotionDataError(f"paths: {p} is neither a BVH file nor a folder")
+    """Every BVH clip of ``paths`` (files or folders, :func:`hmdlib.data.discover_sources`) at least ``min_frames``
+    long (the project keeps clips of >= 64 frames), sorted by name."""
+    files = [f for f in discover_sources(paths) if f.suffix.lower() == ".bvh"]
     if not files:
         raise MotionDataError(f"paths: no BVH files in {[str(p) for p in paths]}")
     clips = [load_budget_clip(f, skeleton, torso) for f in files]
