@@ -22,6 +22,7 @@ the pelvis frame and are streamed in the head's frame as an approximation (a not
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -132,8 +133,15 @@ def run(args) -> int:
         floor_height=args.floor_height,
         head_height=args.head_height,
         max_head_gap=args.max_head_gap,
+        require_hands=False,  # a masked model streams a hand never tracked; another is refused below
     )
+    never = [name for k, name in ((1, "left"), (2, "right")) if not bool(frames.valid[:, k].any())]
     model, frame, what = _load_model(args)
+    if never and not model.input_mask:
+        raise HeadsetInputError(
+            f"{args.log}: the {' and '.join(never)} hand is never tracked; {what} has no validity mask "
+            "(input_mask) and needs a pose to hold (a masked model streams it)"
+        )
     if frame == "pelvis":
         print(
             f"note: {what} was trained in the pelvis frame; a headset has no pelvis, so it is streamed in the "
@@ -146,23 +154,31 @@ def run(args) -> int:
     stem = args.out if args.out is not None else args.log.with_suffix("")
     bvh = args.bvh or stem.with_name(stem.name + ".bvh")
     npz = args.npz or stem.with_name(stem.name + ".npz")
-    write_bvh(bvh, bodies, frames.fps, units=args.bvh_units, order=args.bvh_order)
-    position_error, angle_error = bvh_round_trip_error(bvh, bodies, units=args.bvh_units)
-    if position_error > 1e-4:
-        raise HeadsetInputError(
-            f"{bvh}: read back by hmdlib's BVH reader, a joint is {position_error * 1000:.3f} mm off (> 0.1 mm)"
+    # the BVH goes to a temporary name until it has been read back and the npz written: on an error
+    # neither a BVH that failed its check nor one without its npz is left at the output path
+    unchecked = bvh.with_name(f".{bvh.name}.unchecked")
+    try:
+        write_bvh(unchecked, bodies, frames.fps, units=args.bvh_units, order=args.bvh_order)
+        position_error, angle_error = bvh_round_trip_error(unchecked, bodies, units=args.bvh_units)
+        if position_error > 1e-4:
+            raise HeadsetInputError(
+                f"{bvh}: read back by hmdlib's BVH reader, a joint is {position_error * 1000:.3f} mm off "
+                "(> 0.1 mm); nothing written"
+            )
+        write_stream_npz(
+            npz,
+            bodies,
+            frames.fps,
+            times=frames.times,
+            input_poses=frames.poses,
+            input_valid=frames.valid,
+            input_held=frames.held,
+            convention=frames.convention,
+            model=what,
         )
-    write_stream_npz(
-        npz,
-        bodies,
-        frames.fps,
-        times=frames.times,
-        input_poses=frames.poses,
-        input_valid=frames.valid,
-        input_held=frames.held,
-        convention=frames.convention,
-        model=what,
-    )
+        os.replace(unchecked, bvh)
+    finally:
+        unchecked.unlink(missing_ok=True)
     held = frames.held.sum(0).tolist()
     hands = "given to the model as its validity mask" if model.input_mask else "held at their last pose"
     print(

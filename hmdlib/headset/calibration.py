@@ -70,6 +70,12 @@ class Calibration:
     origin_z: float = 0.0
     floor_height: float = 0.0
 
+    def __post_init__(self):
+        for name in ("yaw", "origin_x", "origin_z", "floor_height"):
+            value = getattr(self, name)
+            if not math.isfinite(_number(value, f"Calibration: {name}")):
+                raise HeadsetInputError(f"Calibration: {name} must be a finite number, got {value!r}")
+
     def transform(self, dtype=torch.float64, device=None) -> Tensor:
         """``C`` [4, 4] (module docstring): calibrated = ``C @ world``."""
         R = yaw_rotation(torch.tensor(-self.yaw, dtype=dtype, device=device))
@@ -97,8 +103,7 @@ def estimate_calibration(
     times: [N]; head: [N, 4, 4]; valid: [N] bool. The first ``seconds`` after the first valid head sample
     define yaw and origin; ``floor_height`` (default 0) or ``head_height`` (not both) the floor.
     """
-    if floor_height is not None and head_height is not None:
-        raise HeadsetInputError("estimate_calibration: give floor_height or head_height, not both")
+    check_calibration_arguments(seconds, floor_height, head_height, "estimate_calibration")
     valid = torch.as_tensor(valid, dtype=torch.bool)
     if not valid.any():
         raise HeadsetInputError("estimate_calibration: the head is never valid")
@@ -114,18 +119,54 @@ def estimate_calibration(
     return Calibration(yaw=yaw, origin_x=float(p[0]), origin_z=float(p[2]), floor_height=floor)
 
 
+def check_calibration_arguments(
+    seconds: float, floor_height: float | None, head_height: float | None, what: str
+) -> None:
+    """Raise HeadsetInputError naming ``what`` unless ``seconds`` is finite and >= 0 and the floor is given
+    by at most one of ``floor_height`` / ``head_height``, finite (a NaN or a negative time would make a NaN
+    calibration, and every body NaN)."""
+    value = _number(seconds, f"{what}: calibration_seconds")
+    if not (math.isfinite(value) and value >= 0):
+        raise HeadsetInputError(f"{what}: calibration_seconds must be a finite number >= 0, got {seconds!r}")
+    if floor_height is not None and head_height is not None:
+        raise HeadsetInputError(f"{what}: give floor_height or head_height, not both")
+    for name, value in (("floor_height", floor_height), ("head_height", head_height)):
+        if value is not None and not math.isfinite(_number(value, f"{what}: {name}")):
+            raise HeadsetInputError(f"{what}: {name} must be a finite number (metres), got {value!r}")
+
+
+def check_max_head_gap(max_head_gap: float, what: str) -> None:
+    """Raise HeadsetInputError naming ``what`` unless ``max_head_gap`` is a number >= 0 (inf: hold any loss)."""
+    if not _number(max_head_gap, f"{what}: max_head_gap") >= 0:
+        raise HeadsetInputError(f"{what}: max_head_gap must be a number >= 0 (seconds), got {max_head_gap!r}")
+
+
+def _number(value, what: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise HeadsetInputError(f"{what} must be a number, got {value!r}") from None
+
+
 def hold_last_valid(
-    poses: Tensor, valid: Tensor, fps: float, max_head_gap: float = MAX_HEAD_GAP
+    poses: Tensor,
+    valid: Tensor,
+    fps: float,
+    max_head_gap: float = MAX_HEAD_GAP,
+    require_hands: bool = True,
 ) -> tuple[Tensor, Tensor]:
     """Fill invalid trackers with their last valid pose (module docstring) -> ``(poses, held)``.
 
     poses: [M, 3, 4, 4] (head, left, right) at ``fps``; valid: [M, 3] bool -> filled poses [M, 3, 4, 4],
     held [M, 3] bool (True where a pose was filled in). Raises HeadsetInputError when a tracker is never
-    valid, or the head is lost for longer than ``max_head_gap`` seconds.
+    valid (with ``require_hands=False`` only the head must be: a hand never tracked keeps its poses, for a
+    model with a validity mask, which does not read them), or the head is lost for longer than
+    ``max_head_gap`` seconds.
     """
+    check_max_head_gap(max_head_gap, "hold_last_valid")
     valid = torch.as_tensor(valid, dtype=torch.bool)
     names = ("head", "left hand", "right hand")
-    for k in range(valid.shape[1]):
+    for k in range(valid.shape[1] if require_hands else 1):
         if not valid[:, k].any():
             raise HeadsetInputError(f"the {names[k]} is never tracked (no valid sample after resampling)")
     _check_head_gaps(valid[:, 0], fps, max_head_gap)

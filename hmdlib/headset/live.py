@@ -11,7 +11,9 @@ at the start only:
 * frames are released once every tracker has been valid once (before that a tracker has no pose to hold:
   offline it takes its first valid one).
 
-A sample with the time of the previous one replaces it (a repeat, the later kept); an earlier time, a bad
+A sample with the time of the previous one replaces it (a repeat, the later kept) for the frames after it;
+the frames before it were made from the first copy, which offline is replaced on both sides (the same
+frames when the two copies are equal, as a sample delivered twice is); an earlier time, a bad
 shape or a non-unit quaternion raise
 :class:`~hmdlib.headset.errors.HeadsetInputError` and leave the state as it was. A head lost for longer
 than ``max_head_gap`` raises when the gap gets that long. :meth:`LiveHeadset.flush` at the end of a
@@ -36,6 +38,8 @@ from hmdlib.headset.calibration import (
     CALIBRATION_SECONDS,
     MAX_HEAD_GAP,
     Calibration,
+    check_calibration_arguments,
+    check_max_head_gap,
     estimate_calibration,
 )
 from hmdlib.headset.conventions import get_convention
@@ -85,6 +89,9 @@ class LiveHeadset:
         self.offsets = offsets
         if not (fps > 0 and max_gap > 0):
             raise HeadsetInputError(f"LiveHeadset: fps and max_gap must be positive, got {fps}, {max_gap}")
+        check_max_head_gap(max_head_gap, "LiveHeadset")
+        if calibration is None:
+            check_calibration_arguments(calibration_seconds, floor_height, head_height, "LiveHeadset")
         self.fps, self.max_gap, self.max_head_gap = float(fps), float(max_gap), float(max_head_gap)
         self.calibration = calibration
         self._calibration_args = (calibration_seconds, floor_height, head_height)

@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 
 from hmdlib.atomic_write import atomic_write_text
+from hmdlib.errors import ConfigError
 from hmdlib.headset.conventions import QUATERNION_TOLERANCE, get_convention
 from hmdlib.headset.errors import HeadsetInputError
 from hmdlib.headset.offsets import TRACKERS
@@ -97,7 +98,10 @@ class HeadsetLog:
                 f"{tuple(self.quaternions.shape)}, {tuple(self.valid.shape)}"
             )
         if self.convention is not None:
-            get_convention(self.convention)
+            try:
+                get_convention(self.convention)
+            except ConfigError as exc:
+                raise ConfigError(f"{self.source}: {exc}") from None
         valid = torch.as_tensor(self.valid, dtype=torch.bool)
         object.__setattr__(self, "valid", valid & ~reported_lost(self.positions, self.quaternions))
         self.check()
@@ -137,7 +141,7 @@ def read_headset_log(path: str | Path) -> HeadsetLog:
     file and line for a malformed file, or ConfigError for an unknown convention in its header."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark (spreadsheet exports) is not text
     except (OSError, UnicodeDecodeError) as exc:
         raise HeadsetInputError(f"{path}: cannot read the headset log ({exc})") from None
     suffix = path.suffix.lower()
@@ -195,6 +199,9 @@ def _read_csv(text: str, source: str) -> HeadsetLog:
     if header is None:
         raise HeadsetInputError(f"{source}: no header row (expected the columns {', '.join(CSV_COLUMNS)})")
     header = [h.strip().lower() for h in header]
+    repeated = sorted({c for c in CSV_COLUMNS if header.count(c) > 1})
+    if repeated:
+        raise HeadsetInputError(f"{source}: the header has the columns {repeated} more than once")
     missing = [c for c in CSV_COLUMNS if c not in header]
     if missing:
         raise HeadsetInputError(

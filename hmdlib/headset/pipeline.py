@@ -119,20 +119,27 @@ def headset_input(
     floor_height: float | None = None,
     head_height: float | None = None,
     max_head_gap: float = MAX_HEAD_GAP,
+    require_hands: bool = True,
 ) -> HeadsetInput:
     """A headset log as the model's input (module docstring): converted, resampled to ``fps``, calibrated
     (``calibration``, or estimated from the first ``calibration_seconds`` with ``floor_height`` /
-    ``head_height``, :func:`~hmdlib.headset.calibration.estimate_calibration`), lost trackers held."""
+    ``head_height``, :func:`~hmdlib.headset.calibration.estimate_calibration`), lost trackers held.
+    ``require_hands=False``: a hand never tracked in the whole log is not an error (its frames are all
+    invalid, its poses the identity), for a model with a validity mask (:func:`stream_bodies` refuses it
+    for another). Errors name the log."""
     stream, repeats, name = log_to_stream(log, convention, offsets)
     times, poses, valid = resample_stream(stream, fps, max_gap)
     if times.shape[0] < 1 or not valid[:, 0].any():
         raise HeadsetInputError(f"{log.source}: the head is never tracked")
-    if calibration is None:
-        calibration = estimate_calibration(
-            times, poses[:, 0], valid[:, 0], calibration_seconds, floor_height, head_height
-        )
-    poses = torch.where(valid[..., None, None], calibration.apply(poses), poses)
-    filled, held = hold_last_valid(poses, valid, fps, max_head_gap)
+    try:
+        if calibration is None:
+            calibration = estimate_calibration(
+                times, poses[:, 0], valid[:, 0], calibration_seconds, floor_height, head_height
+            )
+        poses = torch.where(valid[..., None, None], calibration.apply(poses), poses)
+        filled, held = hold_last_valid(poses, valid, fps, max_head_gap, require_hands)
+    except HeadsetInputError as exc:
+        raise HeadsetInputError(f"{log.source}: {exc}") from None
     return HeadsetInput(times, filled, valid, held, float(fps), calibration, name, log.num_samples, repeats)
 
 
@@ -158,6 +165,13 @@ def stream_bodies(
     predictor = StreamingPredictor(model, jit=jit, canonicalize="headset")
     x = frames.poses.to(dtype=first.dtype, device=first.device)
     valid = None
+    never = [k for k in (1, 2) if not bool(frames.valid[:, k].any())]
+    if never and not getattr(model, "input_mask", False):
+        hands = " and ".join(("left", "right")[k - 1] for k in never)
+        raise HeadsetInputError(
+            f"stream_bodies: the {hands} hand is never tracked, and the model has no validity mask "
+            "(input_mask): it has no pose to hold"
+        )
     if getattr(model, "input_mask", False):
         valid = frames.valid.clone()
         valid[:, 0] = True  # the head is held over short losses (hold_last_valid); longer ones raised

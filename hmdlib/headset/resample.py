@@ -9,8 +9,9 @@ at ``t0 + k / fps``:
   ``w = (t - t_i) / (t_j - t_i)`` (the geodesic; :mod:`hmdlib.geometry.so3`), position linearly:
   the same rule as :func:`hmdlib.data.datasets.resample` for motion capture;
 * validity: a resampled tracker is valid when both of its interpolation neighbours are valid (only the
-  one sample when ``t`` falls on it) and they are at most ``max_gap`` seconds apart (interpolating over a
-  longer hole in the stream would invent motion); times outside the stream are invalid;
+  one sample when ``t`` falls on it, within :data:`TIME_TOLERANCE` on either side) and they are at most
+  ``max_gap`` seconds apart (interpolating over a longer hole in the stream would invent motion); times
+  outside the stream are invalid;
 * repeated samples (the same timestamp twice) are merged, the later one kept; timestamps that go
   backwards are an error (:class:`~hmdlib.headset.errors.HeadsetInputError` naming the sample).
 
@@ -35,10 +36,14 @@ __all__ = [
     "resample_stream",
     "MAX_GAP",
     "ROTATION_TOLERANCE",
+    "TIME_TOLERANCE",
 ]
 
 MAX_GAP = 0.1
 """Seconds: the longest interval between two valid samples that is interpolated (9 frames at 90 Hz)."""
+
+TIME_TOLERANCE = 1e-9
+"""Seconds: a query time this close to a sample's time is on that sample (one nanosecond, XrTime's unit)."""
 
 ROTATION_TOLERANCE = 1e-3
 """A valid pose's rotation block ``R`` must satisfy ``|R^T R - I| <= `` this entrywise, and ``det R > 0``."""
@@ -133,13 +138,15 @@ def interpolate_stream(stream: TrackedStream, query_times, max_gap: float = MAX_
         raise HeadsetInputError(f"interpolate_stream: max_gap must be positive, got {max_gap}")
     t, P, V = stream.times, stream.poses, stream.valid
     N = t.shape[0]
-    i = torch.searchsorted(t, q, right=True) - 1  # t[i] <= q
-    inside = (i >= 0) & (q <= t[-1])
+    # a query within TIME_TOLERANCE of a sample is on it, from either side (t0 + k / fps and a device's
+    # timestamps minus its first agree only to rounding: 1e-13 s either way)
+    i = torch.searchsorted(t, q + TIME_TOLERANCE, right=True) - 1  # t[i] <= q + tolerance
+    inside = (i >= 0) & (q <= t[-1] + TIME_TOLERANCE)
     i = i.clamp(0, N - 1)
     j = (i + 1).clamp(max=N - 1)
     span = t[j] - t[i]
     w = torch.where(span > 0, (q - t[i]) / torch.where(span > 0, span, 1.0), torch.zeros_like(q)).clamp(0, 1)
-    on_sample = w <= 1e-9
+    on_sample = (q - t[i]).abs() <= TIME_TOLERANCE
     w = torch.where(on_sample, torch.zeros_like(w), w)
     valid = inside[:, None] & V[i] & (on_sample[:, None] | (V[j] & (span <= max_gap)[:, None]))
     R0, R1 = P[i, :, :3, :3], P[j, :, :3, :3]

@@ -96,3 +96,41 @@ def test_shapes_are_checked():
         torch.zeros(1), nan, torch.full((1, 3, 4), math.nan), torch.zeros(1, 3, dtype=torch.bool)
     )
     assert log.num_samples == 1
+
+
+def test_a_header_convention_error_names_the_file(tmp_path):
+    csv_path = tmp_path / "take.csv"
+    csv_path.write_text("# convention: vive\n" + ",".join(CSV_COLUMNS) + "\n" + _row(0.0) + "\n")
+    with pytest.raises(ConfigError, match=r"take\.csv: unknown headset convention 'vive'"):
+        read_headset_log(csv_path)
+    jsonl_path = tmp_path / "take.jsonl"
+    jsonl_path.write_text(
+        '{"format": "hmdlib-headset-log", "convention": "vive"}\n'
+        '{"time": 0, "head": {"position": [0, 1.6, 0], "quaternion": [0, 0, 0, 1]}}\n'
+    )
+    with pytest.raises(ConfigError, match=r"take\.jsonl: unknown headset convention 'vive'"):
+        read_headset_log(jsonl_path)
+
+
+def test_a_byte_order_mark_is_not_part_of_the_first_line(tmp_path):
+    """A CSV saved by a spreadsheet starts with U+FEFF: the '# convention' line (or the header) is still read."""
+    text = EXAMPLE.read_text()
+    without_comments = "\n".join(text.splitlines()[2:]) + "\n"  # the column header first
+    for body, convention in ((text, "unity"), (without_comments, None)):
+        path = tmp_path / "bom.csv"
+        path.write_bytes(b"\xef\xbb\xbf" + body.encode())
+        log = read_headset_log(path)
+        assert log.num_samples == 73 and log.convention == convention
+    path = tmp_path / "bom.jsonl"
+    path.write_bytes(b"\xef\xbb\xbf" + b'{"format": "hmdlib-headset-log", "convention": "unity"}\n'
+                     b'{"time": 0, "head": {"position": [0, 1.6, 0], "quaternion": [0, 0, 0, 1]}}\n')  # fmt: skip
+    assert read_headset_log(path).convention == "unity"
+
+
+def test_a_column_given_twice_is_an_error(tmp_path):
+    """Two 'head_px' columns: which one is the head? An error, not the first one silently."""
+    header = ",".join(CSV_COLUMNS) + ",head_px"
+    path = tmp_path / "twice.csv"
+    path.write_text("# convention: unity\n" + header + "\n" + _row(0.0) + ",5.0\n")
+    with pytest.raises(HeadsetInputError, match=r"twice\.csv: the header has the columns \['head_px'\] more"):
+        read_headset_log(path)

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from hmdlib.cli import main
-from hmdlib.headset import LiveHeadset, headset_input, stream_bodies, write_headset_log
+from hmdlib.headset import HeadsetInputError, LiveHeadset, headset_input, stream_bodies, write_headset_log
 from hmdlib.headset.log import HeadsetLog, reported_lost
 from hmdlib.models import StreamingPredictor
 from hmdlib.models.vae import build_model
@@ -99,3 +99,35 @@ def test_hmd_stream_with_a_masked_checkpoint(unity_log, masked_checkpoint, tmp_p
     assert "given to the model as its validity mask" in printed
     with np.load(tmp_path / "take.npz") as npz:
         assert np.isfinite(npz["global_poses"]).all() and npz["input_held"][:, 1].any()
+
+
+def test_a_hand_never_tracked_streams_through_a_masked_model_only(
+    unity_log, masked_checkpoint, tiny_checkpoint, tmp_path, capsys
+):
+    """A one-handed session (the right controller off for the whole log): a masked model is trained for a
+    lost hand and head only, so ``hmd stream`` streams it (it was refused: 'the right hand is never
+    tracked'); a model without a mask has no pose to hold and is refused, naming the log."""
+    log, _ = unity_log
+    valid = log.valid.clone()
+    valid[:, 2] = False
+    one_handed = dataclasses.replace(log, valid=valid)
+    frames = headset_input(one_handed, require_hands=False)
+    assert not frames.valid[:, 2].any() and frames.held[:, 2].all()
+    with pytest.raises(HeadsetInputError, match="right hand is never tracked"):
+        headset_input(one_handed)
+    path, model = masked_checkpoint
+    bodies = stream_bodies(model, frames)
+    predictor = StreamingPredictor(model, canonicalize="headset")
+    want = torch.stack(
+        [predictor.step(frames.poses[m].float(), frames.valid[m]) for m in range(frames.num_frames)]
+    )
+    assert torch.isfinite(bodies).all() and torch.allclose(bodies.float(), want, atol=1e-5)
+    log_path = write_headset_log(tmp_path / "one_handed.csv", one_handed)
+    assert main(["stream", str(log_path), "--checkpoint", str(path), "--out", str(tmp_path / "a")]) == 0
+    assert "right 75" in capsys.readouterr().out
+    plain_path, plain = tiny_checkpoint
+    with pytest.raises(HeadsetInputError, match="right hand is never tracked, and the model has no"):
+        stream_bodies(plain, frames)
+    assert main(["stream", str(log_path), "--checkpoint", str(plain_path), "--out", str(tmp_path / "b")]) == 2
+    assert "one_handed.csv: the right hand is never tracked" in capsys.readouterr().err
+    assert not (tmp_path / "b.bvh").exists() and not (tmp_path / "b.npz").exists()

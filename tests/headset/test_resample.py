@@ -86,3 +86,21 @@ def test_bad_streams_are_named():
         make_stream(ok_times, poses)
     with pytest.raises(HeadsetInputError, match="NaN or inf in the timestamps"):
         make_stream(torch.tensor([0.0, math.nan, 0.02]), _geodesic(ok_times))
+
+
+def test_a_frame_on_a_sample_is_on_it_from_either_side_of_rounding():
+    """Device timestamps with an epoch (here 12345.678 s) minus the first one put a 30 Hz frame that falls
+    on a 90 Hz sample 1e-13 s before or after it, by rounding: either way the frame is on that sample, so a
+    tracker that comes back at that sample is valid there (it was valid or not by the rounding's sign)."""
+    times = 12345.678 + torch.arange(120, dtype=F64) / 90
+    times = times - times[0]
+    frames = torch.arange(40, dtype=F64) / 30
+    assert (frames - times[::3] < 0).any() and (frames - times[::3] > 0).any()  # rounding both ways
+    poses = _geodesic(times)
+    for k in range(30, 66, 3):  # lost up to sample k - 1, back at sample k, on which frame k / 3 falls
+        valid = torch.ones(120, 1, dtype=torch.bool)
+        valid[:k] = False
+        stream, _ = make_stream(times, poses, valid)
+        t, out, ok = resample_stream(stream, 30.0)
+        assert ok[k // 3 :, 0].all() and not ok[: k // 3, 0].any(), k
+        assert torch.allclose(out[k // 3], poses[k], atol=1e-9)

@@ -14,6 +14,7 @@ from hmdlib.data.preprocess import canonical_transform_from_reference, heading_a
 from hmdlib.headset import (
     Calibration,
     HeadsetInputError,
+    LiveHeadset,
     device_log_from_motion,
     headset_input,
     hold_last_valid,
@@ -220,3 +221,54 @@ def test_the_shipped_headset_model_streams_a_device_log_to_a_body():
     err = (a[15:, :, :3, 3] - b[15:, :, :3, 3]).norm(dim=-1)  # from a full 16-frame history on
     assert err.mean() < 0.03, f"MPJPE {100 * err.mean():.2f} cm"
     assert err[:, list(LEGS)].mean() < 0.05
+
+
+@pytest.mark.parametrize(
+    "kwargs, named",
+    [
+        ({"calibration_seconds": -1.0}, "calibration_seconds"),
+        ({"calibration_seconds": math.nan}, "calibration_seconds"),
+        ({"head_height": math.nan}, "head_height"),
+        ({"floor_height": math.inf}, "floor_height"),
+        ({"max_head_gap": -1.0}, "max_head_gap"),
+    ],
+)
+def test_bad_calibration_arguments_are_named(unity_log, kwargs, named):
+    """A negative calibration time or a NaN height gave a NaN calibration (every body NaN, an error from the
+    model's step naming no argument); a negative max_head_gap an error about a loss of 0.00 s."""
+    log, _ = unity_log
+    with pytest.raises(HeadsetInputError, match=named):
+        headset_input(log, **kwargs)
+    with pytest.raises(HeadsetInputError, match=named):
+        LiveHeadset("unity", **kwargs)
+    with pytest.raises(HeadsetInputError, match="Calibration: yaw must be a finite number"):
+        Calibration(yaw=math.nan)
+
+
+def test_the_cli_leaves_no_output_behind_on_an_error(tiny_checkpoint, tmp_path, monkeypatch, capsys):
+    """A BVH that fails its read-back check, or an npz that cannot be written, leaves neither file (nor a
+    temporary one) at the output path; a successful run leaves exactly the two."""
+    import hmdlib.headset as headset
+
+    path, _ = tiny_checkpoint
+    example = ROOT / "examples" / "headset_unity_90hz.csv"
+    out = tmp_path / "out"
+    args = ["stream", str(example), "--checkpoint", str(path), "--out", str(out / "take")]
+    with monkeypatch.context() as m:
+        m.setattr(headset, "bvh_round_trip_error", lambda *a, **k: (0.002, 0.0))
+        assert main(args) == 2
+    assert "2.000 mm off" in capsys.readouterr().err
+    assert not out.exists() or list(out.iterdir()) == []
+
+    def no_npz(*a, **k):
+        raise HeadsetInputError("npz: cannot write")
+
+    with monkeypatch.context() as m:
+        m.setattr(headset, "write_stream_npz", no_npz)
+        assert main(args) == 2
+    assert not out.exists() or list(out.iterdir()) == []
+    assert main(args) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["take.bvh", "take.npz"]
+    capsys.readouterr()
+    assert main([*args, "--calibration-seconds", "-1"]) == 2
+    assert "calibration_seconds must be a finite number >= 0, got -1.0" in capsys.readouterr().err
