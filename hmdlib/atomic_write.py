@@ -4,7 +4,8 @@ Every writer of hmdlib goes through :func:`atomic_open` (checkpoints, the data c
 results): it writes to a temporary file in the target's folder (``.<name>.<random>.tmp``), flushes and
 ``fsync``-s it, then moves it onto the target with ``os.replace`` (atomic within one file system, on POSIX and
 Windows). On any error the temporary file is removed and the target is left as it was. Missing parent
-folders are created. Like :func:`tempfile.mkstemp`, the new file is readable by its owner only.
+folders are created. The file gets the permissions ``open()`` would give it (``0o666`` less the umask) or, when
+it replaces a file, that file's (:func:`tempfile.mkstemp` alone would make it readable by its owner only).
 """
 
 from __future__ import annotations
@@ -12,12 +13,24 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
 __all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text", "atomic_write_json"]
+
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)  # read once: os.umask can only be read by setting it
+
+
+def _target_mode(path: Path) -> int:
+    """The permissions of the file at ``path`` if there is one, else what ``open()`` would create."""
+    try:
+        return stat.S_IMODE(path.stat().st_mode)
+    except FileNotFoundError:
+        return 0o666 & ~_UMASK
 
 
 @contextlib.contextmanager
@@ -34,6 +47,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb", encoding: str = "utf-
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, _target_mode(path))
         fh = os.fdopen(fd, "wb") if mode == "wb" else os.fdopen(fd, "w", encoding=encoding, newline="")
         with fh:
             yield fh

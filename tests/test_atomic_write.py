@@ -42,3 +42,16 @@ def test_torch_save_through_atomic_open(tmp_path):
     with atomic_open(tmp_path / "w.pt") as fh:
         torch.save({"w": torch.arange(3)}, fh)
     assert torch.equal(torch.load(tmp_path / "w.pt", weights_only=True)["w"], torch.arange(3))
+
+
+def test_permissions_as_open_would_give_them_or_those_of_the_file_replaced(tmp_path):
+    import os
+    import stat
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")  # what open() creates under this process's umask
+    new = atomic_write_text(tmp_path / "new.txt", "x")
+    assert stat.S_IMODE(new.stat().st_mode) == stat.S_IMODE(plain.stat().st_mode)
+    os.chmod(new, 0o640)
+    atomic_write_text(new, "y")
+    assert stat.S_IMODE(new.stat().st_mode) == 0o640
