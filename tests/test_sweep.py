@@ -249,19 +249,6 @@ def test_figures_from_the_tiny_sweep(tiny_sweep, tmp_path):
     assert all((out / n).stat().st_size > 1000 for n in names)
 
 
-def test_edited_evaluation_code_reevaluates_without_retraining(tiny_sweep, monkeypatch):
-    # last user of the module fixture: it leaves records of the "edited" code behind
-    import hmdlib.experiments.sweep as sweep
-
-    plan, data, out = tiny_sweep["plan"], tiny_sweep["data"], tiny_sweep["root"] / "out"
-    stamps = [r.checkpoint_path.stat().st_mtime_ns for r in plan]
-    monkeypatch.setattr(sweep, "evaluation_fingerprint", lambda: {"hmdlib.models.predict": "edited"})
-    result = run_sweep(plan, out, data=data)
-    assert result.ids("trained") == [r.run_id for r in plan]
-    assert [r.checkpoint_path.stat().st_mtime_ns for r in plan] == stamps  # loaded, not retrained
-    assert run_sweep(plan, out, data=data).ids("skipped") == [r.run_id for r in plan]
-
-
 def test_backend_choice_errors(tmp_path, monkeypatch, capsys):
     import sys
 
@@ -281,3 +268,152 @@ def test_backend_choice_errors(tmp_path, monkeypatch, capsys):
     assert "hmdlib[ray]" in capsys.readouterr().err
     assert main(["sweep", "--max-retries", "1", "--models", "1", "--out", str(tmp_path)]) == 2
     assert "--max-retries: only with --backend ray" in capsys.readouterr().err
+
+
+# ---- audit: failures, bad input, run ids, moved folders ----------------------------------------------------
+def test_a_run_that_fails_has_no_row_from_an_earlier_sweep(tiny_sweep, tmp_path, monkeypatch):
+    import shutil
+
+    import hmdlib.experiments.sweep as sweep
+
+    out = tmp_path / "out"
+    shutil.copytree(tiny_sweep["root"] / "out", out)
+    # another definition of m1 (2 epochs) whose run fails: the 1-epoch row of the earlier sweep is not its result
+    plan = expand_grid(
+        base_config(None, overrides={**TINY, "max_epochs": 2}),
+        SweepGrid(models=(1,), latent_dims=(4,), blocks=(1,), betas=(0.1,)),
+        out,
+    )
+
+    def fail(run, data, start_frame=0, progress=False):
+        raise RuntimeError(f"{run.run_id} broke")
+
+    monkeypatch.setattr(sweep, "execute_run", fail)
+    result = run_sweep(plan, out, data=tiny_sweep["data"])
+    assert list(result.failed) == ["m1_d4_n1_b0.1"] and "broke" in result.failed["m1_d4_n1_b0.1"]
+    assert [r["run_id"] for r in result.rows] == ["m0_d4_n1_b0.1", "m3_d4_n1_b0.1"]
+    assert [r["run_id"] for r in read_rows(out / "results.json")] == ["m0_d4_n1_b0.1", "m3_d4_n1_b0.1"]
+
+
+def test_skipped_rows_name_the_folder_the_run_is_in_now(tiny_sweep, tmp_path):
+    import shutil
+
+    out = tmp_path / "moved"
+    shutil.copytree(tiny_sweep["root"] / "out", out)
+    plan = expand_grid(
+        base_config(None, overrides=TINY),
+        SweepGrid(models=(0, 1), latent_dims=(4,), blocks=(1,), betas=(0.1,)),
+        out,
+    )
+    result = run_sweep(plan, out, data=tiny_sweep["data"])
+    assert result.ids("skipped") == [r.run_id for r in plan]
+    by_id = {r["run_id"]: r for r in result.rows}
+    for run in plan:
+        assert by_id[run.run_id]["run_dir"] == str(run.run_dir)
+        assert by_id[run.run_id]["checkpoint"] == str(run.checkpoint_path)
+
+
+def test_an_out_dir_that_is_a_file_is_an_error_naming_out(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    grid = SweepGrid(models=(1,), latent_dims=(4,), blocks=(1,), betas=(1,))
+    for out, message in ((afile, "is a file"), (afile / "sub", "cannot be the sweep folder")):
+        plan = expand_grid(RunConfig(**TINY), grid, out)
+        with pytest.raises(ConfigError, match=f"--out: .*{message}"):
+            run_sweep(plan, out, data=object())  # before any data are touched or any run starts
+    assert main(["sweep", "--models", "1", "--latent-dims", "4", "--blocks", "1", "--out", str(afile)]) == 2
+    assert "--out:" in capsys.readouterr().err
+    assert afile.read_text() == "not a folder"
+
+
+def test_distinct_betas_get_distinct_run_ids(tmp_path):
+    assert run_id(1, 15, 3, 1e-4) == "m1_d15_n3_b0.0001"  # the usual betas keep their :g names
+    assert run_id(0, 15, 3, 5.0) == "m0_d15_n3_b5" and run_id(0, 15, 3, 0.01) == "m0_d15_n3_b0.01"
+    grid = SweepGrid(models=(1,), latent_dims=(4,), blocks=(1,), betas=(0.1234567, 0.12345671))
+    plan = expand_grid(RunConfig(), grid, tmp_path)
+    assert len({r.run_id for r in plan}) == 2  # :g gave both "b0.123457"
+    assert [r.config.beta for r in plan] == [0.1234567, 0.12345671]
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"betas": ("0.1",)}, "betas"),
+        ({"betas": (True,)}, "betas"),
+        ({"models": (1.0,)}, "models"),
+        ({"models": (True,)}, "models"),
+        ({"latent_dims": (15.0,)}, "latent_dims"),
+    ],
+)
+def test_grid_values_of_the_wrong_type_raise_config_error(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        SweepGrid(**kwargs)
+
+
+def test_model0_beta_of_the_wrong_type(tmp_path):
+    with pytest.raises(ConfigError, match="model0_beta"):
+        expand_grid(RunConfig(), SweepGrid(models=(3,)), tmp_path, model0_beta="0.1")
+
+
+def test_runs_with_other_augmentation_are_other_data(tmp_path):
+    from hmdlib.experiments import PlannedRun
+
+    real = RunConfig(setting=1, data_source="real", data_paths=("clips",), device="cpu")
+    plan = [
+        PlannedRun("a", real.replace(name="a"), tmp_path / "a"),
+        PlannedRun("b", real.replace(name="b", augment=("mirror",)), tmp_path / "b"),
+    ]
+    with pytest.raises(ConfigError, match="data fields"):
+        run_sweep(plan, tmp_path)
+
+
+def test_a_config_file_sweep_has_its_own_default_folder(capsys):
+    from tests.conftest import ROOT
+
+    args = ["sweep", "--dry-run", "--models", "1", "--latent-dims", "15", "--blocks", "3", "--betas", "0.01"]
+    assert main([*args, "--config", str(ROOT / "configs" / "model1.toml")]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "1 runs -> runs/sweep-model1"
+    assert main(args) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "1 runs -> runs/sweep-reduced"
+
+
+def test_a_killed_local_worker_fails_its_runs_and_the_sweep_goes_on(tiny_sweep, tmp_path):
+    import multiprocessing
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "out"
+    plan = expand_grid(
+        base_config(None, overrides=TINY),
+        SweepGrid(models=(1, 2), latent_dims=(4,), blocks=(1,), betas=(0.1, 1.0)),
+        out,
+    )[:3]
+    killed = []
+
+    def kill_a_worker(event, run, outcome):  # as the out-of-memory killer would
+        if event == "start" and not killed and multiprocessing.active_children():
+            time.sleep(0.5)
+            pid = multiprocessing.active_children()[0].pid
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    result = run_sweep(plan, out, workers=2, data=tiny_sweep["data"], callback=kill_a_worker)
+    assert killed
+    assert len(result.outcomes) == 3  # every run has an outcome: none dropped
+    assert result.failed and all("terminated abruptly" in e for e in result.failed.values())
+    assert result.ids("trained") == [plan[2].run_id]  # submitted after the crash, to a fresh pool
+    assert [r["run_id"] for r in read_rows(out / "results.json")] == [plan[2].run_id]
+
+
+def test_edited_evaluation_code_reevaluates_without_retraining(tiny_sweep, monkeypatch):
+    # last user of the module fixture: it leaves records of the "edited" code behind
+    import hmdlib.experiments.sweep as sweep
+
+    plan, data, out = tiny_sweep["plan"], tiny_sweep["data"], tiny_sweep["root"] / "out"
+    stamps = [r.checkpoint_path.stat().st_mtime_ns for r in plan]
+    monkeypatch.setattr(sweep, "evaluation_fingerprint", lambda: {"hmdlib.models.predict": "edited"})
+    result = run_sweep(plan, out, data=data)
+    assert result.ids("trained") == [r.run_id for r in plan]
+    assert [r.checkpoint_path.stat().st_mtime_ns for r in plan] == stamps  # loaded, not retrained
+    assert run_sweep(plan, out, data=data).ids("skipped") == [r.run_id for r in plan]

@@ -228,3 +228,22 @@ def test_cli_ray_backend(ray_sweep, data, capsys):
     assert "--address: only with --backend ray" in capsys.readouterr().err
     assert main([*args, "--backend", "ray", "--address", "auto", "--workers", "2"]) == 2
     assert "cluster's resources decide" in capsys.readouterr().err
+
+
+def test_a_failed_ray_run_drops_the_row_an_earlier_sweep_left(ray_sweep, tmp_path, data):
+    import shutil
+
+    out, logs = tmp_path / "out", tmp_path / "logs"
+    logs.mkdir()
+    shutil.copytree(ray_sweep["out"], out)
+    grid = SweepGrid(models=(1,), latent_dims=(4,), blocks=(1,), betas=(0.1,))
+    plan = expand_grid(base_config(None, overrides={**TINY, "max_epochs": 3}), grid, out)  # another M1
+    result = run_sweep(
+        plan,
+        out,
+        data=data[0],
+        backend="ray",
+        ray_options=RayOptions(execute=instrumented(logs, {M1: "raise"})),
+    )
+    assert list(result.failed) == [M1]
+    assert [r["run_id"] for r in result.rows] == [M0, M3]  # not the 2-epoch M1 of the earlier sweep

@@ -97,7 +97,12 @@ def add_parser(subparsers) -> None:
         help="re-runs of a run whose worker or node died (default 3; Python errors are not retried)",
     )
     add_start_frame_option(p)
-    p.add_argument("--out", type=Path, default=None, help="sweep folder (default: runs/sweep-<preset>)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="sweep folder (default: runs/sweep-<preset>, with --config runs/sweep-<config file's stem>)",
+    )
     add_cache_dir_option(p)
     p.add_argument("--dry-run", action="store_true", help="list the planned runs and exit")
     p.add_argument("--progress", action="store_true", help="a progress bar over the runs on stderr")
@@ -134,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{', '.join(ray_given)}: only with --backend ray")
     base = base_config(args.preset, args.config, args.overrides)
     grid = PRESETS[args.preset].grid.subset(args.models, args.latent_dims, args.blocks, args.betas)
-    out = args.out or Path("runs") / f"sweep-{args.preset}"
+    # another base config is another sweep: its own folder, not the preset's (whose runs it would replace)
+    out = args.out or Path("runs") / f"sweep-{args.config.stem if args.config else args.preset}"
     plan = expand_grid(base, grid, out, args.model0_beta)
     if args.dry_run:
         for r in plan:

@@ -28,6 +28,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,10 @@ BACKENDS = ("local", "ray")
 """``run_sweep(backend=...)`` / ``hmd sweep --backend``: a local process pool, or tasks on a Ray cluster."""
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 @dataclass(frozen=True)
 class SweepGrid:
     """The values to sweep: ``models`` (settings 0-4), ``latent_dims`` d, ``blocks`` n, ``betas``.
@@ -88,6 +93,8 @@ class SweepGrid:
             if len(set(values)) != len(values):
                 raise ConfigError(f"sweep grid: {name} = {list(values)} repeats a value")
             object.__setattr__(self, name, values)
+        if any(isinstance(m, bool) or not isinstance(m, int) for m in self.models):
+            raise ConfigError(f"sweep grid: models = {list(self.models)}: need integers in {list(MODEL_IDS)}")
         unknown = [m for m in self.models if m not in MODEL_IDS]
         if unknown:
             raise ConfigError(f"sweep grid: unknown model id(s) {unknown}; models are {list(MODEL_IDS)}")
@@ -95,7 +102,7 @@ class SweepGrid:
             raise ConfigError(f"sweep grid: latent_dims = {list(self.latent_dims)}: need integers >= 1")
         if any(isinstance(n, bool) or not isinstance(n, int) or n < 0 for n in self.blocks):
             raise ConfigError(f"sweep grid: blocks = {list(self.blocks)}: need integers >= 0")
-        if any(not math.isfinite(b) or b < 0 for b in self.betas):
+        if any(not _is_number(b) or not math.isfinite(b) or b < 0 for b in self.betas):
             raise ConfigError(f"sweep grid: betas = {list(self.betas)}: need finite numbers >= 0")
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
 
@@ -206,11 +213,13 @@ class SweepResult:
 
 # ---- planning ------------------------------------------------------------------------------------------
 def _beta_tag(beta: float) -> str:
-    return format(float(beta), "g")
+    tag = format(float(beta), "g")  # 6 significant digits: exact for the usual betas, else the full repr
+    return tag if float(tag) == float(beta) else repr(float(beta))
 
 
 def run_id(setting: int, latent_dim: int, num_blocks: int, beta: float) -> str:
-    """The folder name of a run: ``m{setting}_d{d}_n{n}_b{beta:g}``, e.g. ``m3_d15_n6_b0.0001``."""
+    """The folder name of a run: ``m{setting}_d{d}_n{n}_b{beta:g}``, e.g. ``m3_d15_n6_b0.0001`` (a beta that
+    ``:g`` would round, such as 0.12345671, is written in full, so that distinct betas get distinct ids)."""
     return f"m{setting}_d{latent_dim}_n{num_blocks}_b{_beta_tag(beta)}"
 
 
@@ -256,7 +265,9 @@ def expand_grid(
     Returns ``len(d) * len(n) * (len(beta) * #models)`` runs for the full model list (150 for the paper).
     """
     runs_root = Path(out_dir).resolve() / "runs"
-    if model0_beta is not None and (not math.isfinite(model0_beta) or model0_beta < 0):
+    if model0_beta is not None and (
+        not _is_number(model0_beta) or not math.isfinite(model0_beta) or model0_beta < 0
+    ):
         raise ConfigError(f"model0_beta = {model0_beta!r}: need a finite number >= 0")
     frozen = [m for m in grid.models if m in (3, 4)]
     plan: list[PlannedRun] = []
@@ -365,7 +376,10 @@ def finished_row(run: PlannedRun, manifest_hash: str, start_frame: int = 0) -> d
     ):
         return None
     row = record.get("row")
-    return dict(row) if isinstance(row, dict) else None
+    if not isinstance(row, dict):
+        return None
+    # the folder may have been moved or copied since: the row names where the run is now
+    return {**row, "run_dir": str(run.run_dir), "checkpoint": str(run.checkpoint_path)}
 
 
 # ---- one run ---------------------------------------------------------------------------------------------
@@ -493,7 +507,8 @@ def run_sweep(
     per run, retries). With Ray and no address, ``workers`` runs go at once on a local cluster started here;
     the callback's "start" is then the submission. The table is the same as the local backend's.
     Raises ConfigError for an empty plan, duplicate run ids, runs with different data, ``workers < 1``, an
-    unknown backend, or ``backend="ray"`` without Ray installed.
+    unknown backend, ``backend="ray"`` without Ray installed, or an ``out_dir`` that cannot be a folder.
+    A run that fails has no row in the table (a row an earlier sweep left for its id is dropped).
     """
     from hmdlib.experiments.results import merge_rows, write_results
 
@@ -512,7 +527,7 @@ def run_sweep(
     ids = [r.run_id for r in plan]
     if len(set(ids)) != len(ids):
         raise ConfigError("sweep: the plan repeats run ids")
-    data_fields = ("data_source", "data_minutes", "data_seed", "data_paths", "frame")
+    data_fields = ("data_source", "data_minutes", "data_seed", "data_paths", "augment", "frame")
     specs = {tuple(getattr(r.config, f) for f in data_fields) for r in plan}
     if len(specs) != 1:
         raise ConfigError(f"sweep: runs differ in their data fields {data_fields}; use one sweep per dataset")
@@ -520,9 +535,15 @@ def run_sweep(
     missing = sorted({r.depends_on for r in plan if r.depends_on and r.depends_on not in by_id})
     if missing:
         raise ConfigError(f"sweep: runs depend on model-0 runs missing from the plan: {missing}")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"--out: {out_dir} is a file, not a folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a file, or a file above it
+        raise ConfigError(f"--out: {out_dir} cannot be the sweep folder ({exc.strerror or exc})") from None
     if data is None:
         data = prepare_sweep_data(plan[0].config, cache_dir)
-    out_dir = Path(out_dir)
     outcomes: dict[str, RunOutcome] = {}
     bar = None
     if progress:
@@ -532,7 +553,9 @@ def run_sweep(
 
     def write_table() -> tuple[Path, Path, list[dict[str, Any]]]:
         new_rows = [outcomes[r.run_id].row for r in plan if r.run_id in outcomes and outcomes[r.run_id].row]
-        rows = merge_rows(out_dir / "results.json", new_rows)
+        # a run that failed in this sweep has no result: not the row an earlier sweep left in the table
+        failed = {rid for rid, o in outcomes.items() if o.status == "failed"}
+        rows = [r for r in merge_rows(out_dir / "results.json", new_rows) if r.get("run_id") not in failed]
         return (*write_results(rows, out_dir / "results.csv", out_dir / "results.json"), rows)
 
     def settle(run: PlannedRun, outcome: RunOutcome) -> None:
@@ -591,18 +614,19 @@ def _run_local(
             return False
         return None if parent.status == "failed" else True
 
-    pending = list(plan)
-    running: dict[Future, tuple[PlannedRun, float]] = {}
-    pool = None
-    if workers > 1:
+    def new_pool() -> ProcessPoolExecutor:
         import multiprocessing
 
-        pool = ProcessPoolExecutor(
+        return ProcessPoolExecutor(
             max_workers=workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_worker,
             initargs=(data, num_threads),
         )
+
+    pending = list(plan)
+    running: dict[Future, tuple[PlannedRun, float]] = {}
+    pool = new_pool() if workers > 1 else None
     try:
         while pending or running:
             started_any = False
@@ -638,7 +662,15 @@ def _run_local(
                         msg = f"{type(exc).__name__}: {exc}"
                         settle(run, RunOutcome(run.run_id, "failed", None, msg, time.perf_counter() - t0))
                     break  # re-scan: dependents may be ready now
-                running[pool.submit(_run_in_worker, run, start_frame)] = (run, t0)
+                try:
+                    future = pool.submit(_run_in_worker, run, start_frame)
+                except BrokenProcessPool:
+                    # a worker died (killed, out of memory): the runs it took down are settled as failed
+                    # below; the rest of the plan goes on in a fresh pool
+                    pool.shutdown(wait=True)
+                    pool = new_pool()
+                    future = pool.submit(_run_in_worker, run, start_frame)
+                running[future] = (run, t0)
             if running and (not started_any or len(running) >= workers or not pending):
                 done, _ = wait(list(running), return_when=FIRST_COMPLETED)
                 for fut in done:
