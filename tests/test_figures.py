@@ -145,3 +145,10 @@ def test_qualitative_figure_colours_joints_by_error():
     with pytest.raises(ValueError, match="frames"):
         figure4_qualitative(gt, {"m": gt}, frames=[99])
     plt.close(fig)
+
+
+def test_select_runs_breaks_ties_by_run_id(table):
+    rows = table[table.model == 1].head(3).copy()
+    rows["position_error_cm"] = 1.0
+    for order in (rows, rows.iloc[::-1]):
+        assert select_runs(order, models=(1,))[1]["run_id"] == min(rows["run_id"])

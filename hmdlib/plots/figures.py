@@ -320,7 +320,7 @@ def select_runs(
     table, models: Sequence[int] = (1, 2, 3, 4), setting: Mapping[str, Any] | None = None
 ) -> dict[int, dict[str, Any]]:
     """One row per model: the one matching ``setting`` (e.g. ``{"latent_dim": 30, "num_blocks": 3,
-    "beta": 0.01}``), or, without it, the lowest ``position_error_cm``. Models without rows are left out."""
+    "beta": 0.01}``), or, without it, the lowest ``position_error_cm`` (ties: the first ``run_id``). Models without rows are left out."""
     df = _frame(table, ["position_error_cm"], models)
     if setting:
         for k, v in setting.items():
@@ -329,7 +329,8 @@ def select_runs(
             df = df[np.isclose(df[k].astype(float), float(v))]
     out = {}
     for m, group in df.groupby("model"):
-        out[int(m)] = group.sort_values("position_error_cm").iloc[0].to_dict()
+        keys = ["position_error_cm", "run_id"] if "run_id" in group.columns else ["position_error_cm"]
+        out[int(m)] = group.sort_values(keys, kind="stable").iloc[0].to_dict()  # ties: the first run id
     if not out:
         raise ConfigError(
             f"results table has no runs of models {list(models)} with setting {dict(setting or {})}"
