@@ -55,7 +55,12 @@ def add_parser(subparsers) -> None:
         "--head-height", type=float, default=None, help="the user's standing head-joint height (m)"
     )
     p.add_argument("--calibration-seconds", type=float, default=0.5, help="start heading over these seconds")
-    p.add_argument("--fps", type=float, default=30.0, help="the model's frame rate (default 30)")
+    p.add_argument(
+        "--fps",
+        type=float,
+        default=30.0,
+        help="the model's frame rate: 30, the rate every model is trained at",
+    )
     p.add_argument("--max-gap", type=float, default=0.1, help="longest gap interpolated (s, default 0.1)")
     p.add_argument(
         "--max-head-gap", type=float, default=0.25, help="longest head loss held (s, default 0.25)"
@@ -104,6 +109,8 @@ def _load_model(args):
 def run(args) -> int:
     import torch
 
+    from hmdlib.data.preprocess import TARGET_FPS
+    from hmdlib.errors import ConfigError
     from hmdlib.headset import (
         DEFAULT_OFFSETS,
         TrackerOffsets,
@@ -116,6 +123,13 @@ def run(args) -> int:
     )
     from hmdlib.headset.errors import HeadsetInputError
 
+    if args.fps != TARGET_FPS:  # before reading anything: another rate gives a wrong body, not an error
+        raise ConfigError(
+            f"--fps {args.fps:g}: the models are trained at {TARGET_FPS:g} Hz (the preprocessing resamples every "
+            "data set to that rate); at another rate a frame and the model's history span other times than in "
+            f"training, a wrong body. Leave --fps at {TARGET_FPS:g} (the log itself may be at any rate: it is "
+            "resampled)"
+        )
     torch.set_num_threads(max(1, args.threads))
     log = read_headset_log(args.log)
     offsets = (

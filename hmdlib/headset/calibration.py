@@ -135,6 +135,34 @@ def check_calibration_arguments(
             raise HeadsetInputError(f"{what}: {name} must be a finite number (metres), got {value!r}")
 
 
+def check_fixed_calibration(
+    calibration: Calibration | None,
+    calibration_seconds: float | None,
+    floor_height: float | None,
+    head_height: float | None,
+    what: str,
+) -> None:
+    """Raise HeadsetInputError naming ``what`` and the arguments when a fixed ``calibration`` comes with
+    arguments that only an estimated one reads (they would be ignored: a floor the user asked for, not used)."""
+    if calibration is None:
+        return
+    given = [
+        name
+        for name, value in (
+            ("calibration_seconds", calibration_seconds),
+            ("floor_height", floor_height),
+            ("head_height", head_height),
+        )
+        if value is not None
+    ]
+    if given:
+        names = " and ".join(given)
+        raise HeadsetInputError(
+            f"{what}: {names} given with a fixed calibration, which sets the floor, heading and origin itself "
+            f"({names} would be ignored); give the Calibration (e.g. Calibration(floor_height=...)) or {names}"
+        )
+
+
 def check_max_head_gap(max_head_gap: float, what: str) -> None:
     """Raise HeadsetInputError naming ``what`` unless ``max_head_gap`` is a number >= 0 (inf: hold any loss)."""
     if not _number(max_head_gap, f"{what}: max_head_gap") >= 0:

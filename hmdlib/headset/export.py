@@ -13,10 +13,11 @@ Leaves (feet, head, wrists) get an ``End Site`` for display only. Angles are wri
 the joints read back within about 1e-5 m (:func:`bvh_round_trip_error`).
 
 **npz** (``np.savez``, :data:`NPZ_FORMAT`): ``global_poses`` [M, 22, 4, 4], ``joint_positions`` [M, 22, 3],
-``local_rotations`` [M, 22, 3, 3], ``root_position`` [M, 3], ``times`` [M] (s), ``fps``,
-``input_poses`` [M, 3, 4, 4] (the calibrated head and wrists fed to the model), ``input_valid`` and
-``input_held`` [M, 3] (tracked / held, :mod:`hmdlib.headset.calibration`), ``joint_names``, ``parents``,
-``rest_joints`` [22, 3], ``format``, ``convention``, ``model``.
+``local_rotations`` [M, 22, 3, 3], ``root_position`` [M, 3], ``times`` [M] (s, float64: float32 would be
+0.2 ms coarse after an hour), ``fps``, ``input_poses`` [M, 3, 4, 4] (the calibrated head and wrists fed to
+the model), ``input_valid`` and ``input_held`` [M, 3] (tracked / held, :mod:`hmdlib.headset.calibration`),
+``joint_names``, ``parents``, ``rest_joints`` [22, 3], ``format``, ``convention``, ``model``; the other
+float arrays are float32.
 """
 
 from __future__ import annotations
@@ -179,7 +180,9 @@ def write_stream_npz(path: str | Path, global_poses, fps: float, **extra) -> Pat
         "rest_joints": skeleton.rest_joints.float().numpy(),
     }
     for key, value in extra.items():
-        if isinstance(value, torch.Tensor):
+        if isinstance(value, torch.Tensor) and key == "times":
+            value = value.double().numpy()  # float32: about 0.2 ms steps after an hour
+        elif isinstance(value, torch.Tensor):
             value = value.numpy() if value.dtype == torch.bool else value.float().numpy()
         arrays[key] = np.asarray(value)
     with atomic_open(path, "wb") as fh:

@@ -17,8 +17,10 @@ frames when the two copies are equal, as a sample delivered twice is); an earlie
 shape or a non-unit quaternion raise
 :class:`~hmdlib.headset.errors.HeadsetInputError` and leave the state as it was. A head lost for longer
 than ``max_head_gap`` raises when the gap gets that long. :meth:`LiveHeadset.flush` at the end of a
-stream releases the frame that falls on the last sample. A tracker flagged valid with NaN/inf values or
-a position of exactly (0, 0, 0) is taken as lost (:func:`hmdlib.headset.log.reported_lost`).
+stream releases the frame that falls on the last sample, and raises, as the offline path does, when a
+tracker was never tracked (a stream shorter than ``max_head_gap`` without the head). A tracker flagged
+valid with NaN/inf values or a position of exactly (0, 0, 0) is taken as lost
+(:func:`hmdlib.headset.log.reported_lost`).
 
     live = LiveHeadset("unity")
     predictor = StreamingPredictor(model, canonicalize="headset")
@@ -39,6 +41,7 @@ from hmdlib.headset.calibration import (
     MAX_HEAD_GAP,
     Calibration,
     check_calibration_arguments,
+    check_fixed_calibration,
     check_max_head_gap,
     estimate_calibration,
 )
@@ -68,9 +71,11 @@ class LiveFrame:
 class LiveHeadset:
     """Device samples -> 30 Hz frames for :class:`~hmdlib.models.StreamingPredictor` (module docstring).
 
-    convention, offsets, fps, max_gap, max_head_gap: as :func:`~hmdlib.headset.pipeline.headset_input`;
-    calibration: a fixed :class:`~hmdlib.headset.calibration.Calibration`, or None to estimate it from the
-    first ``calibration_seconds`` with ``floor_height`` or ``head_height``.
+    convention, offsets, fps, max_gap, max_head_gap: as :func:`~hmdlib.headset.pipeline.headset_input`
+    (``fps`` 30 for the models, which are trained at that rate; the predictor cannot check it);
+    calibration: a fixed :class:`~hmdlib.headset.calibration.Calibration` (then the next three are an
+    error), or None to estimate it from the first ``calibration_seconds`` (default 0.5) with ``floor_height``
+    or ``head_height``.
     """
 
     def __init__(
@@ -80,7 +85,7 @@ class LiveHeadset:
         fps: float = 30.0,
         max_gap: float = MAX_GAP,
         calibration: Calibration | None = None,
-        calibration_seconds: float = CALIBRATION_SECONDS,
+        calibration_seconds: float | None = None,
         floor_height: float | None = None,
         head_height: float | None = None,
         max_head_gap: float = MAX_HEAD_GAP,
@@ -90,6 +95,9 @@ class LiveHeadset:
         if not (fps > 0 and max_gap > 0):
             raise HeadsetInputError(f"LiveHeadset: fps and max_gap must be positive, got {fps}, {max_gap}")
         check_max_head_gap(max_head_gap, "LiveHeadset")
+        check_fixed_calibration(calibration, calibration_seconds, floor_height, head_height, "LiveHeadset")
+        if calibration_seconds is None:
+            calibration_seconds = CALIBRATION_SECONDS
         if calibration is None:
             check_calibration_arguments(calibration_seconds, floor_height, head_height, "LiveHeadset")
         self.fps, self.max_gap, self.max_head_gap = float(fps), float(max_gap), float(max_head_gap)
@@ -143,7 +151,9 @@ class LiveHeadset:
 
     def flush(self) -> list[LiveFrame]:
         """At the end of a stream: the frame on the last sample (if a tick falls on it) and any frames still
-        held back for calibration."""
+        held back for calibration. Raises HeadsetInputError when a tracker was never tracked, as
+        :func:`~hmdlib.headset.pipeline.headset_input` does (a stream too short for the head-loss check);
+        nothing pushed, nothing to flush."""
         if self._last is None:
             return []
         t, p, v = self._last
@@ -164,6 +174,8 @@ class LiveHeadset:
         if self.calibration is None:
             seconds, floor_height, head_height = self._calibration_args
             heads = [(tick, v[0]) for tick, _, v in self._pending if v[0]]
+            if not heads and final:  # offline: "the head is never tracked", not an empty stream
+                raise HeadsetInputError(self._never_tracked())
             if not heads or (not final and self._pending[-1][0] <= heads[0][0] + seconds):
                 return []
             times = torch.tensor([tick for tick, _, _ in self._pending], dtype=torch.float64)
@@ -184,13 +196,11 @@ class LiveHeadset:
                 if valid[k]:
                     self._held[k] = poses[k]
             if any(h is None for h in self._held):
-                if final:
-                    raise HeadsetInputError(
-                        "LiveHeadset: a tracker was never tracked to the end of the stream"
-                    )
                 # offline, a tracker not yet seen takes its first valid pose: look ahead in the pending frames
                 ahead = self._first_valid_ahead()
                 if ahead is None:
+                    if final:
+                        raise HeadsetInputError(self._never_tracked())
                     return out
                 for k in range(3):
                     if self._held[k] is None:
@@ -212,6 +222,17 @@ class LiveHeadset:
         if any(self._held[k] is None and found[k] is None for k in range(3)):
             return None
         return found
+
+    def _never_tracked(self) -> str:
+        """The message for the trackers with no valid frame made or pending (at the end of a stream)."""
+        seen = [h is not None for h in self._held]
+        for _, _, valid in self._pending:
+            seen = [s or bool(v) for s, v in zip(seen, valid, strict=True)]
+        names = [n for n, s in zip(("head", "left hand", "right hand"), seen, strict=True) if not s]
+        verb = "is" if len(names) == 1 else "are"
+        return (
+            f"LiveHeadset: the {' and '.join(names)} {verb} never tracked (no valid sample after resampling)"
+        )
 
     def _check_head(self, ok: bool) -> None:
         self._head_lost = 0 if ok else self._head_lost + 1

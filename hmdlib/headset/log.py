@@ -23,7 +23,10 @@ per sample::
     {"time": 0.0111, "head": {"position": [x, y, z], "quaternion": [x, y, z, w], "valid": true},
      "left": {...}, "right": {"valid": false}}
 
-A tracker that is ``null`` or has ``"valid": false`` is invalid; ``"valid"`` defaults to true.
+A tracker that is ``null``, left out or has ``"valid": false`` is invalid; ``"valid"`` defaults to true.
+The keys are those above and no others: an unknown key (``"lefthand"``, ``"vaild"``) is an error naming it,
+since a misspelled tracker would otherwise be read as a lost one. In CSV, the 25 columns and no others (an unnamed, empty
+column, as a trailing comma makes, is allowed).
 """
 
 from __future__ import annotations
@@ -58,6 +61,9 @@ LOG_FORMAT = "hmdlib-headset-log"
 _FIELDS = ("px", "py", "pz", "qx", "qy", "qz", "qw", "valid")
 CSV_COLUMNS = ("time", *(f"{t}_{f}" for t in TRACKERS for f in _FIELDS))
 """The 25 columns of the CSV format."""
+_JSON_HEADER_KEYS = ("format", "convention")
+_JSON_SAMPLE_KEYS = ("time", *TRACKERS)
+_JSON_TRACKER_KEYS = ("position", "quaternion", "valid")
 
 
 def reported_lost(positions: Tensor, quaternions: Tensor) -> Tensor:
@@ -207,6 +213,12 @@ def _read_csv(text: str, source: str) -> HeadsetLog:
         raise HeadsetInputError(
             f"{source}: the header lacks the columns {missing} (format in docs/headset.md)"
         )
+    unknown = [h for h in header if h not in CSV_COLUMNS and h != ""]  # "": a trailing comma, checked per row
+    if unknown:  # a column that is not read is data dropped silently
+        raise HeadsetInputError(
+            f"{source}: the header has unknown columns {unknown}; the format has exactly the columns "
+            f"{', '.join(CSV_COLUMNS)} (docs/headset.md)"
+        )
     col = {c: header.index(c) for c in CSV_COLUMNS}
     rows = []
     for n, record in enumerate(reader):
@@ -216,6 +228,8 @@ def _read_csv(text: str, source: str) -> HeadsetLog:
         where = f"{source}:{line_no}"
         if len(record) != len(header):
             raise HeadsetInputError(f"{where}: {len(record)} fields, the header has {len(header)}")
+        if any(record[k].strip() for k, h in enumerate(header) if h == ""):
+            raise HeadsetInputError(f"{where}: a value under a column without a name")
         t = _number(record[col["time"]], where)
         pos, quat, val = [], [], []
         for tracker in TRACKERS:
@@ -242,8 +256,11 @@ def _read_jsonl(text: str, source: str) -> HeadsetLog:
         if "format" in obj and not rows:
             if obj["format"] != LOG_FORMAT:
                 raise HeadsetInputError(f"{where}: format {obj['format']!r} is not {LOG_FORMAT!r}")
+            _check_keys(obj, _JSON_HEADER_KEYS, "the header", where)
             convention = obj.get("convention")
             continue
+        # a misspelled tracker ("lefthand") would otherwise be read as a lost one, silently
+        _check_keys(obj, _JSON_SAMPLE_KEYS, "a sample", where)
         if "time" not in obj:
             raise HeadsetInputError(f"{where}: a sample needs a 'time' (seconds)")
         t = _json_number(obj["time"], f"{where} (time)")
@@ -255,12 +272,22 @@ def _read_jsonl(text: str, source: str) -> HeadsetLog:
                 continue
             if not isinstance(entry, dict):
                 raise HeadsetInputError(f"{where}: {tracker} must be an object or null")
+            _check_keys(entry, _JSON_TRACKER_KEYS, tracker, where)  # "vaild": false would read as valid
             ok = _flag(entry.get("valid", True), f"{where} ({tracker}.valid)")
             p = _json_vector(entry.get("position"), 3, f"{where} ({tracker}.position)", ok)
             q = _json_vector(entry.get("quaternion"), 4, f"{where} ({tracker}.quaternion)", ok)
             pos.append(p), quat.append(q), val.append(ok)
         rows.append((t, pos, quat, val))
     return _log(rows, convention, source)
+
+
+def _check_keys(obj: dict, known: tuple[str, ...], what: str, where: str) -> None:
+    unknown = [k for k in obj if k not in known]
+    if unknown:
+        raise HeadsetInputError(
+            f"{where}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} in "
+            f"{what}; the known keys are {', '.join(known)} (format in docs/headset.md)"
+        )
 
 
 def _json_number(value, where: str) -> float:

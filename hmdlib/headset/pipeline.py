@@ -18,11 +18,13 @@ from dataclasses import dataclass
 
 import torch
 
+from hmdlib.data.preprocess import TARGET_FPS
 from hmdlib.errors import ConfigError
 from hmdlib.headset.calibration import (
     CALIBRATION_SECONDS,
     MAX_HEAD_GAP,
     Calibration,
+    check_fixed_calibration,
     estimate_calibration,
     hold_last_valid,
 )
@@ -115,18 +117,23 @@ def headset_input(
     fps: float = 30.0,
     max_gap: float = MAX_GAP,
     calibration: Calibration | None = None,
-    calibration_seconds: float = CALIBRATION_SECONDS,
+    calibration_seconds: float | None = None,
     floor_height: float | None = None,
     head_height: float | None = None,
     max_head_gap: float = MAX_HEAD_GAP,
     require_hands: bool = True,
 ) -> HeadsetInput:
-    """A headset log as the model's input (module docstring): converted, resampled to ``fps``, calibrated
-    (``calibration``, or estimated from the first ``calibration_seconds`` with ``floor_height`` /
-    ``head_height``, :func:`~hmdlib.headset.calibration.estimate_calibration`), lost trackers held.
-    ``require_hands=False``: a hand never tracked in the whole log is not an error (its frames are all
-    invalid, its poses the identity), for a model with a validity mask (:func:`stream_bodies` refuses it
-    for another). Errors name the log."""
+    """A headset log as the model's input (module docstring): converted, resampled to ``fps`` (the models
+    need 30, :data:`~hmdlib.data.preprocess.TARGET_FPS`: :func:`stream_bodies`), calibrated (a fixed
+    ``calibration``, or estimated from the first ``calibration_seconds``, default
+    :data:`~hmdlib.headset.calibration.CALIBRATION_SECONDS`, with ``floor_height`` / ``head_height``,
+    :func:`~hmdlib.headset.calibration.estimate_calibration`; with a ``calibration`` these three are an
+    error), lost trackers held. ``require_hands=False``: a hand never tracked in the whole log is not an
+    error (its frames are all invalid, its poses the identity), for a model with a validity mask
+    (:func:`stream_bodies` refuses it for another). Errors name the log."""
+    check_fixed_calibration(calibration, calibration_seconds, floor_height, head_height, "headset_input")
+    if calibration_seconds is None:
+        calibration_seconds = CALIBRATION_SECONDS
     stream, repeats, name = log_to_stream(log, convention, offsets)
     times, poses, valid = resample_stream(stream, fps, max_gap)
     if times.shape[0] < 1 or not valid[:, 0].any():
@@ -161,6 +168,12 @@ def stream_bodies(
 
     if frame not in ("headset", "pelvis"):
         raise ConfigError(f"stream_bodies: frame must be 'headset' or 'pelvis', got {frame!r}")
+    if float(frames.fps) != TARGET_FPS:  # the 16-frame history would span another time: a wrong body
+        raise ConfigError(
+            f"stream_bodies: the frames are at {frames.fps:g} Hz; the models are trained at {TARGET_FPS:g} Hz "
+            f"(the preprocessing resamples every data set to hmdlib.data.TARGET_FPS): make them with "
+            f"headset_input(..., fps={TARGET_FPS:g})"
+        )
     first = next(model.parameters())
     predictor = StreamingPredictor(model, jit=jit, canonicalize="headset")
     x = frames.poses.to(dtype=first.dtype, device=first.device)

@@ -64,3 +64,24 @@ def test_live_errors_leave_the_state():
     with pytest.raises(HeadsetInputError, match="the head is lost for 0.27 s"):
         for k in range(4, 60):
             live.push(k * 0.011, p, q, lost)
+
+
+@pytest.mark.parametrize("calibrated", [False, True])
+@pytest.mark.parametrize(
+    "lost, named", [(0, "the head is never tracked"), (1, "the left hand is never tracked")]
+)
+def test_a_short_stream_without_a_tracker_raises_as_offline(unity_log, calibrated, lost, named):
+    """0.1 s without the head (shorter than max_head_gap): flush returned no frames, where headset_input
+    raises "the head is never tracked"; a hand never tracked raised a message naming no tracker."""
+    log, _ = unity_log
+    valid = log.valid[:10].clone()
+    valid[:, lost] = False
+    short = type(log)(
+        log.times[:10], log.positions[:10], log.quaternions[:10], valid, log.convention, "short"
+    )
+    with pytest.raises(HeadsetInputError, match=named):
+        headset_input(short)
+    live = LiveHeadset("unity", calibration=Calibration() if calibrated else None)
+    with pytest.raises(HeadsetInputError, match=f"LiveHeadset: {named}"):
+        _replay(live, short)
+    assert LiveHeadset("unity").flush() == []  # nothing pushed: nothing to flush

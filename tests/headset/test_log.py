@@ -134,3 +134,41 @@ def test_a_column_given_twice_is_an_error(tmp_path):
     path.write_text("# convention: unity\n" + header + "\n" + _row(0.0) + ",5.0\n")
     with pytest.raises(HeadsetInputError, match=r"twice\.csv: the header has the columns \['head_px'\] more"):
         read_headset_log(path)
+
+
+def test_unknown_keys_and_columns_are_named(tmp_path):
+    """A misspelled tracker ("lefthand") was read as a lost left hand, a misspelled "vaild": false as tracked,
+    an extra CSV column dropped: now each is an error naming the file, line and key."""
+    head = '"head": {"position": [0, 1.6, 0], "quaternion": [0, 0, 0, 1]}'
+    hand = '{"position": [0.2, 1, 0], "quaternion": [0, 0, 0, 1]}'
+    first = '{"format": "hmdlib-headset-log", "convention": "openxr"}\n'
+    ok = _write(tmp_path, first + f'{{"time": 0, {head}, "left": {hand}, "right": null}}\n', "ok.jsonl")
+    assert read_headset_log(ok).valid.tolist() == [[True, True, False]]
+    cases = [
+        (first + f'{{"time": 0, {head}, "lefthand": {hand}}}\n', r":2: unknown key 'lefthand' in a sample"),
+        (
+            first + f'{{"time": 0, {head}, "left": {{"position": [0, 1, 0], "quaternion": [0, 0, 0, 1], '
+            '"vaild": false}}\n',
+            r":2: unknown key 'vaild' in left; the known keys are position, quaternion, valid",
+        ),
+        (
+            '{"format": "hmdlib-headset-log", "conventoin": "unity"}\n',
+            r":1: unknown key 'conventoin' in the header",
+        ),
+    ]
+    for text, message in cases:
+        with pytest.raises(HeadsetInputError, match=r"bad\.jsonl" + message):
+            read_headset_log(_write(tmp_path, text, "bad.jsonl"))
+    with pytest.raises(HeadsetInputError, match=r"the known keys are time, head, left, right"):
+        read_headset_log(_write(tmp_path, cases[0][0], "bad.jsonl"))
+    path = _write(tmp_path, ",".join(CSV_COLUMNS) + ",frame\n" + _row(0.0) + ",7\n")
+    with pytest.raises(HeadsetInputError, match=r"bad\.csv: the header has unknown columns \['frame'\]"):
+        read_headset_log(path)
+
+
+def test_a_trailing_comma_is_an_empty_column_not_an_unknown_one(tmp_path):
+    path = _write(tmp_path, ",".join(CSV_COLUMNS) + ",\n" + _row(0.0) + ",\n", "trailing.csv")
+    assert read_headset_log(path).num_samples == 1
+    path = _write(tmp_path, ",".join(CSV_COLUMNS) + ",\n" + _row(0.0) + ",7\n", "valued.csv")
+    with pytest.raises(HeadsetInputError, match=r"valued\.csv:2: a value under a column without a name"):
+        read_headset_log(path)

@@ -144,6 +144,7 @@ def test_stream_bodies_and_the_cli(unity_log, tiny_checkpoint, tmp_path, capsys)
         assert str(npz["format"]) == "hmdlib-stream-v1" and npz["global_poses"].shape == (75, 22, 4, 4)
         assert npz["input_held"][:, 1].sum() == int(frames.held[:, 1].sum())
         assert np.abs(npz["joint_positions"] - bodies[..., :3, 3].numpy()).max() < 1e-5
+        assert npz["times"].dtype == np.float64 and np.array_equal(npz["times"], frames.times.numpy())
 
 
 def test_the_cli_on_the_example_log_and_its_errors(tiny_checkpoint, tmp_path, capsys):
@@ -272,3 +273,51 @@ def test_the_cli_leaves_no_output_behind_on_an_error(tiny_checkpoint, tmp_path, 
     capsys.readouterr()
     assert main([*args, "--calibration-seconds", "-1"]) == 2
     assert "calibration_seconds must be a finite number >= 0, got -1.0" in capsys.readouterr().err
+
+
+def test_npz_times_keep_their_resolution_after_an_hour(tmp_path):
+    """times were float32: 0.24 ms steps at t = 1 h, so frames 1/30 s apart came back 0.1 ms off."""
+    from hmdlib.headset import write_stream_npz
+
+    times = 3600.0 + torch.arange(3, dtype=F64) / 30
+    path = write_stream_npz(
+        tmp_path / "hour.npz", torch.eye(4, dtype=F64).repeat(3, 22, 1, 1), 30.0, times=times
+    )
+    with np.load(path) as npz:
+        assert npz["times"].dtype == np.float64 and np.array_equal(npz["times"], times.numpy())
+
+
+def test_another_frame_rate_is_refused(unity_log, tiny_checkpoint, tmp_path, capsys):
+    """Every model is trained at 30 Hz (the preprocessing's TARGET_FPS): --fps 60 streamed the model at 60 Hz,
+    a wrong body and exit status 0."""
+    from hmdlib.errors import ConfigError
+
+    log, _ = unity_log
+    path, model = tiny_checkpoint
+    with pytest.raises(ConfigError, match="the frames are at 60 Hz; the models are trained at 30 Hz"):
+        stream_bodies(model, headset_input(log, fps=60.0))
+    example = ROOT / "examples" / "headset_unity_90hz.csv"
+    out = tmp_path / "take"
+    assert main(["stream", str(example), "--checkpoint", str(path), "--out", str(out), "--fps", "60"]) == 2
+    assert "--fps 60: the models are trained at 30 Hz" in capsys.readouterr().err
+    assert not out.with_suffix(".bvh").exists() and not out.with_suffix(".npz").exists()
+    assert main(["stream", str(example), "--checkpoint", str(path), "--out", str(out), "--fps", "30"]) == 0
+
+
+@pytest.mark.parametrize(
+    "kwargs, named",
+    [
+        ({"floor_height": 0.0}, "floor_height given with a fixed calibration"),
+        ({"head_height": 1.49}, "head_height given with a fixed calibration"),
+        ({"calibration_seconds": 0.5}, "calibration_seconds given with a fixed calibration"),
+        ({"floor_height": -1.6, "calibration_seconds": 1.0}, "calibration_seconds and floor_height given"),
+    ],
+)
+def test_a_fixed_calibration_with_calibration_arguments_is_an_error(unity_log, kwargs, named):
+    """With a Calibration, floor_height / head_height / calibration_seconds were ignored silently."""
+    log, _ = unity_log
+    with pytest.raises(HeadsetInputError, match=f"headset_input: {named}"):
+        headset_input(log, calibration=Calibration(), **kwargs)
+    with pytest.raises(HeadsetInputError, match=f"LiveHeadset: {named}"):
+        LiveHeadset("unity", calibration=Calibration(), **kwargs)
+    headset_input(log, calibration=Calibration(floor_height=-1.6))  # the floor given by the calibration
