@@ -166,3 +166,40 @@ def test_elbo_and_iwae_restricted_to_the_observed_joints(tiny_model_and_batch):
         prior = torch.distributions.Normal(torch.zeros_like(q.loc), torch.ones_like(q.scale))
         log_w = per_joint[..., list(HEAD_AND_HANDS)].sum(-1) + (prior.log_prob(z) - q.log_prob(z)).sum(-1)
     torch.testing.assert_close(iw_part, torch.logsumexp(log_w, 0) - math.log(4), rtol=1e-5, atol=1e-4)
+
+
+def test_iwae_converges_to_log_px_computed_by_quadrature():
+    """A model with d = 2: log p(x) = log of the integral of p(x | z) N(z; 0, I) over a grid (two grids, the
+    second 10 sd around the posterior, must agree). With q the posterior's moment-matched Gaussian, 1.5x
+    wider, L_1 < L_10 < L_2000 and L_2000 reaches log p(x) from below: a wrong prior, q or likelihood term
+    in the bound would be off by nats."""
+    s1, s2 = 0.5, 1.0  # a posterior broad enough for the grid (sd about 0.1)
+    config = RunConfig(setting=1, latent_dim=2, num_blocks=1, hidden_dim=32, frame_step=1, seed=0)
+    model = build_model(config).double().eval()
+    full = tiny_data().validation.batch(torch.arange(1))
+    one = WindowBatch(full.global_poses[:, -1:].double(), full.local_rotations[:, -1:].double())
+
+    def log_px(lo, hi, n=201):
+        axes = [torch.linspace(float(lo[k]), float(hi[k]), n, dtype=torch.float64) for k in range(2)]
+        z = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
+        ll = log_likelihood(model.decode(z[:, None, None]), model.targets(one), s1, s2)[:, 0, 0]
+        log_joint = ll + Normal(0.0, 1.0).log_prob(z).sum(-1)
+        area = math.prod(float(a[1] - a[0]) for a in axes)
+        w = torch.softmax(log_joint, 0)[:, None]
+        mean = (w * z).sum(0)
+        return float(torch.logsumexp(log_joint, 0)) + math.log(area), mean, ((w * (z - mean) ** 2).sum(0)).sqrt()
+
+    with torch.no_grad():
+        coarse, mean, sd = log_px(torch.full((2,), -6.0), torch.full((2,), 6.0))
+        exact, mean, sd = log_px(mean - 10 * sd, mean + 10 * sd)
+        assert abs(coarse - exact) < 0.05
+        model.encoder.output.weight.zero_()  # q(z | x) = N(mean, (1.5 sd)^2) whatever x
+        model.encoder.output.bias.copy_(torch.cat([mean, (1.5 * sd).square().log()]))
+        g = torch.Generator().manual_seed(0)
+        rep = repeated_frame(one, 10)
+        bounds = {K: iwae_bound(model, rep, K, g, s1, s2, chunk_size=1000)[0] for K in (1, 10, 2000)}
+    means = {K: float(b.mean()) for K, b in bounds.items()}
+    assert means[1] < means[10] < means[2000]
+    se = float(bounds[2000].std()) / math.sqrt(10)
+    assert exact - 0.05 < means[2000] < exact + 4 * se + 1e-3
+    assert means[1] < exact - 0.5  # the ELBO's gap is visible at this width of q
