@@ -29,6 +29,10 @@ from hmdlib.errors import MotionDataError
 from hmdlib.geometry import so3
 from hmdlib.skeleton import NUM_JOINTS, Skeleton
 
+FINGERPRINT_MODULES = ("hmdlib.geometry.so3",)
+"""Modules outside hmdlib.data whose code decides this one's numbers: part of the real-data cache key
+(:func:`hmdlib.data.cache.code_fingerprint`), so that editing them rebuilds imported data."""
+
 __all__ = [
     "AMASS_LICENCE",
     "POSE_WIDTHS",

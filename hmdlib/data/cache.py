@@ -87,14 +87,23 @@ def hash_file(path: str | Path, chunk: int = 1 << 20) -> str:
 def code_fingerprint(module_names: Iterable[str]) -> dict[str, str]:
     """SHA-256 (first 16 hex digits) of the source file of each importable module; absent ones are skipped.
 
-    Part of the cache key, so that editing the code that produced the data invalidates the cache.
+    Part of the cache key, so that editing the code that produced the data invalidates the cache. A module
+    names further modules whose code decides its output in ``FINGERPRINT_MODULES`` (the importers:
+    ``hmdlib.geometry.so3``); those are hashed too, so a module only the importers compute with changes the
+    real-data key and not the synthetic one.
     """
-    out = {}
-    for name in module_names:
+    out, seen = {}, set()
+    pending = list(module_names)
+    while pending:
+        name = pending.pop(0)
+        if name in seen:
+            continue
+        seen.add(name)
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError:
             continue
+        pending.extend(getattr(module, "FINGERPRINT_MODULES", ()))
         try:
             source = inspect.getsourcefile(module)
         except TypeError:  # built-in or synthetic module object without a file

@@ -1,6 +1,9 @@
 """The on-disk cache: reuse when nothing changed, rebuild when anything did, corrupt entries rebuilt."""
 
+import ast
+import importlib
 import importlib.util
+import inspect
 import sys
 import types
 from pathlib import Path
@@ -286,6 +289,51 @@ def test_real_cache_follows_file_contents(tmp_path, monkeypatch):
         f.write_text("oops")
     with pytest.raises(MotionDataError, match="none of the 5 files"):
         prepare_real([src], cache_dir=cache_dir)
+
+
+def _direct_hmdlib_imports(name: str) -> set[str]:
+    """The hmdlib modules that module ``name`` imports (top level or inside functions), packages resolved to the
+    module that defines each imported name; constants re-exported by a package count as the package."""
+    out = set()
+    for node in ast.walk(ast.parse(inspect.getsource(importlib.import_module(name)))):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("hmdlib"):
+            parent = importlib.import_module(node.module)
+            for alias in node.names:
+                obj = getattr(parent, alias.name)
+                is_module = isinstance(obj, types.ModuleType)
+                out.add(obj.__name__ if is_module else getattr(obj, "__module__", node.module))
+        elif isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("hmdlib")}
+    # a package's __init__ only re-exports (its names resolve to their modules above)
+    return {m for m in out if not hasattr(importlib.import_module(m), "__path__")}
+
+
+REAL_DATA_MODULES = (  # the modules whose code turns a BVH / AMASS file into prepared windows
+    "hmdlib.data.bvh_parser",
+    "hmdlib.data.bvh",
+    "hmdlib.data.amass",
+    "hmdlib.data.retarget",
+    "hmdlib.data.sources",
+    "hmdlib.data.resample",
+    "hmdlib.data.preprocess",
+    "hmdlib.data.windows",
+    "hmdlib.data.motion",
+)
+
+
+def test_real_cache_key_covers_the_code_the_importers_compute_with(tmp_path, monkeypatch):
+    """Every module the importers import is in the real-data key, so editing it rebuilds the imported data.
+    Before: hmdlib.geometry.so3 (every BVH Euler angle, AMASS's axis-angle, the retarget's quaternions, the
+    resampler's slerp) was not, and a cache built before an edit there was loaded as if nothing had changed."""
+    (tmp_path / "clip.bvh").write_text("never read: the spec is captured before the build")
+    specs = []
+    monkeypatch.setattr(datasets, "prepare_cached", lambda kind, spec, *a, **k: specs.append(spec))
+    prepare_real([tmp_path], cache_dir=tmp_path / "cache")
+    covered = set(specs[0]["code"])
+    assert set(REAL_DATA_MODULES) <= covered
+    needed = set().union(*(_direct_hmdlib_imports(m) for m in REAL_DATA_MODULES)) - {"hmdlib.errors"}
+    assert "hmdlib.geometry.so3" in needed
+    assert needed <= covered, f"not in the real-data cache key: {sorted(needed - covered)}"
 
 
 @pytest.mark.real_data

@@ -192,3 +192,18 @@ def test_follow_mode_reproduces_the_rig_bones_with_bent_spines(shared_data):
     spine3_neck = [JOINT_NAMES.index("spine3"), JOINT_NAMES.index("neck")]
     med = lambda L: np.degrees(np.median(so3.geodesic_angle(L[:, spine3_neck]).numpy(), 0))  # noqa: E731
     assert med(follow).min() > 25.0 and med(natural).max() < 15.0
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("side, up, down", [("left", 20, 21), ("right", 21, 20)])
+def test_raising_one_hand_raises_that_smpl_wrist(shared_data, side, up, down):
+    # the body's left is +X in SMPL's frame and joint 20 its left wrist: the actor's raised hand must be it
+    seq = load_bvh(shared_data / f"bandai/dataset-2/dataset-2_raise-up-{side}-hand_normal_001.bvh")
+    J = seq.joint_positions().double().numpy()
+    head = np.median(J[:, 15, 1])
+    assert J[:, up, 1].max() > head + 0.05 and J[:, down, 1].max() < head - 0.4
+    # and the pose is not a mirror image: walking, the left hip is on the walker's left (up x forward)
+    walk = load_bvh(shared_data / "bandai/dataset-2/dataset-2_walk_normal_001.bvh").joint_positions().double()
+    forward = (walk[-1, 0] - walk[0, 0]).numpy() * [1, 0, 1]
+    left = np.cross([0.0, 1.0, 0.0], forward / np.linalg.norm(forward))
+    assert float(np.median((walk[:, 1] - walk[:, 2]).numpy() @ left)) > 0.1
