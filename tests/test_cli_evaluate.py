@@ -366,3 +366,16 @@ def test_cli_a_checkpoint_draws_samples_on_a_subset_of_whole_datasets(folders, t
         ["evaluate", "--checkpoint", str(checkpoint), "--data", "x", "--test-data", "y"], capsys
     )
     assert code == 2 and "--data would be unused" in err
+    assert "unfinished run" not in printed
+    # a run still training is scored, and the output says so
+    from hmdlib.checkpoint_io import read_checkpoint, save_checkpoint
+
+    payload = read_checkpoint(checkpoint)
+    payload["finished"] = False
+    save_checkpoint(tmp_path / "unfinished.pt", payload)
+    argv = ["evaluate", "--checkpoint", str(tmp_path / "unfinished.pt"), "--sample-windows", "1"]
+    code, printed, _ = _run(
+        [*argv, "--test-data", str(folders / "a"), "--output", str(tmp_path / "u.json")], capsys
+    )
+    assert code == 0 and "unfinished.pt is an unfinished run: 1 of 1 epochs trained" in printed
+    assert json.loads((tmp_path / "u.json").read_text())["method"]["finished"] is False

@@ -11,7 +11,8 @@ What is scored:
 * without --test-data, the test split of --data (5 % of each dataset's sequences, held out), and the output
   says so: "test split, n of N windows". A checkpoint uses the data of its own config unless --data says
   otherwise; an empty split is an error naming the data. A shipped course model (--course-model, see
-  `hmd course list`) is scored on the test split of the course world it was trained on.
+  `hmd course list`) is scored on the test split of the course world it was trained on. A checkpoint of a
+  run still training or interrupted is scored at its best epoch so far, and the output says so.
 * --test-data SOURCE ...: every 64-frame window (stride 4) of each source, no split, one result (and one
   table row) per source; every file left out (shorter than 64 frames at 30 Hz, or rejected by its importer)
   is named.
@@ -219,7 +220,14 @@ def run(args: argparse.Namespace) -> int:
             "samples": args.samples,
             "seed": args.seed,
             "trained_on": metadata.get("manifest_hash"),
+            "finished": bool(metadata.get("finished", True)),
+            "epochs": len(metadata.get("history", [])),
         }
+        if not method["finished"]:  # a run still training (or interrupted) scores its best epoch so far
+            print(
+                f"note: {args.checkpoint} is an unfinished run: {method['epochs']} of {config.max_epochs} epochs "
+                "trained; scoring its best epoch so far"
+            )
     elif args.course_model is not None:
         from hmdlib.course import WORLDS, course_manifest, course_world, load_course_model
 
