@@ -150,6 +150,12 @@ def load_amass_npz(
         poses = _member(data, "poses", path)
         trans = _member(data, "trans", path)
         fps = _member(data, rate_key, path)
+        for other in (k for k in _FRAMERATE_KEYS if k in keys and k != rate_key):
+            second = _member(data, other, path)  # both spellings: they must agree, or which one is right?
+            if second.size != 1 or fps.size != 1 or float(second.item()) != float(fps.item()):
+                raise _fail(
+                    path, f"{rate_key!r} and {other!r} disagree ({fps.tolist()} and {second.tolist()})"
+                )
     if fps.size != 1:
         raise _fail(path, f"{rate_key!r} must be one number, got shape {list(fps.shape)}")
     fps = check_source_fps(fps.item(), f"{path}: {rate_key!r}")

@@ -6,6 +6,7 @@ import torch
 
 from hmdlib.data.amass import AMASS_LICENCE, Z_UP_TO_Y_UP, load_amass_npz
 from hmdlib.data.sources import PAPER_AMASS_DATASETS, import_amass, import_directory
+from hmdlib.errors import MotionDataError
 from hmdlib.geometry import so3
 from hmdlib.skeleton import REST_JOINTS, Skeleton, forward_kinematics
 
@@ -79,3 +80,11 @@ def test_import_amass_layout_selects_paper_datasets(tmp_path):
         "amass/CMU",
         "amass/KIT",
     ]
+
+
+def test_both_frame_rate_keys_must_agree(tmp_path):
+    write_amass(tmp_path / "same.npz", mocap_frame_rate=np.array(120.0))
+    assert load_amass_npz(tmp_path / "same.npz").fps == 120.0
+    write_amass(tmp_path / "two.npz", mocap_frame_rate=np.array(60.0))
+    with pytest.raises(MotionDataError, match=r"two\.npz.*'mocap_framerate' and 'mocap_frame_rate' disagree"):
+        load_amass_npz(tmp_path / "two.npz")
