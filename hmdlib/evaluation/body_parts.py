@@ -50,7 +50,7 @@ def mean_by_body_part(per_joint: torch.Tensor) -> dict[str, float]:
 def joint_positions(x: torch.Tensor, name: str = "poses") -> torch.Tensor:
     """(..., J, 4, 4) poses -> (..., J, 3) translations; (..., J, 3) positions pass through.
 
-    Raises TypeError / ValueError naming ``name`` for a non-tensor, another shape, or NaN / inf.
+    Raises TypeError / ValueError naming ``name`` for a non-tensor, another shape, no entries, or NaN / inf.
     """
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
@@ -60,6 +60,8 @@ def joint_positions(x: torch.Tensor, name: str = "poses") -> torch.Tensor:
         p = x
     else:
         raise ValueError(f"{name} must have shape (..., J, 4, 4) or (..., J, 3), got {tuple(x.shape)}")
+    if p.numel() == 0:
+        raise ValueError(f"{name} is empty (shape {tuple(x.shape)}): nothing to score")
     if not torch.isfinite(p).all():
         raise ValueError(f"{name} contains NaN or inf")
     return p

@@ -16,6 +16,8 @@ formula.
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Sequence
 
 import numpy as np
@@ -92,8 +94,36 @@ def _check_pair(predicted: Tensor, target: Tensor) -> None:
             f"predicted and target must have the same shape, got {tuple(predicted.shape)} and {tuple(target.shape)}"
         )
     for name, x in (("predicted", predicted), ("target", target)):
+        if x.numel() == 0:
+            raise ValueError(f"{name} is empty (shape {tuple(x.shape)}): nothing to score")
         if not torch.isfinite(x).all():
             raise ValueError(f"{name} contains NaN or inf")
+
+
+def _check_fps(fps: float) -> float:
+    if isinstance(fps, bool) or not isinstance(fps, numbers.Real) or not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be positive and finite, got {fps!r}")
+    return float(fps)
+
+
+def _check_start_frame(start_frame: int, T: int) -> None:
+    if (
+        isinstance(start_frame, bool)
+        or not isinstance(start_frame, numbers.Integral)
+        or not 0 <= start_frame < T
+    ):
+        raise ValueError(f"start_frame must be an integer in [0, {T}), got {start_frame!r}")
+
+
+def _check_joints(name: str, joints: Sequence[int]) -> tuple[int, ...]:
+    joints = tuple(joints)
+    if not joints or not all(
+        isinstance(j, numbers.Integral) and not isinstance(j, bool) and 0 <= j < NUM_JOINTS for j in joints
+    ):
+        raise ValueError(
+            f"{name} must be a non-empty set of joint indices in [0, {NUM_JOINTS}), got {joints!r}"
+        )
+    return joints
 
 
 def finite_difference(x: Tensor, order: int, fps: float, dim: int = -3) -> Tensor:
@@ -147,14 +177,13 @@ def evaluate_poses(
     """
     _check_pair(predicted, target)
     T = predicted.shape[-4]
-    if not 0 <= start_frame < T:
-        raise ValueError(f"start_frame must be in [0, {T}), got {start_frame}")
+    _check_start_frame(start_frame, T)
     if T < 4:
         raise ValueError(f"need at least 4 frames per window (for the jerk), got T = {T}")
-    if fps <= 0:
-        raise ValueError(f"fps must be positive, got {fps}")
-    joints = tuple(range(NUM_JOINTS)) if joints is None else tuple(joints)
-    legs = tuple(legs)
+    fps = _check_fps(fps)
+    joints = tuple(range(NUM_JOINTS)) if joints is None else _check_joints("joints", joints)
+    legs = _check_joints("legs", legs)
+    start_frame = int(start_frame)
 
     pred = predicted.detach().to(torch.float64)
     true = target.detach().to(torch.float64)
@@ -215,8 +244,10 @@ def per_joint_errors(
     """
     _check_pair(predicted, target)
     T = predicted.shape[-4]
-    if not 0 <= start_frame < T or T < 3:
-        raise ValueError(f"need T >= 3 and 0 <= start_frame < T, got T = {T}, start_frame = {start_frame}")
+    if T < 3:
+        raise ValueError(f"need at least 3 frames per window (for the acceleration), got T = {T}")
+    _check_start_frame(start_frame, T)
+    start_frame, fps = int(start_frame), _check_fps(fps)
     pred = predicted.detach().to(torch.float64)
     true = target.detach().to(torch.float64)
     p_pred, p_true = se3.translation(pred), se3.translation(true)

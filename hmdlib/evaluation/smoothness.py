@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 
 from hmdlib.evaluation.body_parts import PARTS_AND_ALL, joint_positions, mean_by_body_part
-from hmdlib.evaluation.metrics import finite_difference
+from hmdlib.evaluation.metrics import _check_fps, finite_difference
 
 Tensor = torch.Tensor
 
@@ -54,8 +54,7 @@ def derivative_magnitudes(
     """
     if order not in SMOOTHNESS_UNITS:
         raise ValueError(f"order must be 2 (acceleration) or 3 (jerk), got {order!r}")
-    if not fps > 0:
-        raise ValueError(f"fps must be positive, got {fps!r}")
+    fps = _check_fps(fps)
     p = joint_positions(poses, name).to(torch.float64)
     _check_frames(name, p, order, start_frame)
     d = finite_difference(p, order, float(fps), dim=-3)  # entry k is frame k + order
@@ -95,6 +94,13 @@ def smoothness(
         raise ValueError(
             f"predicted and target must have the same T and joints, got {tuple(predicted.shape)} and "
             f"{tuple(target.shape)}"
+        )
+    if len(tt) > len(tp) or any(
+        b not in (1, a) for a, b in zip(tp[len(tp) - len(tt) : -3], tt[:-3], strict=True)
+    ):
+        raise ValueError(
+            f"target's leading axes must broadcast to predicted's (the same windows), got {tuple(target.shape)} "
+            f"for predicted {tuple(predicted.shape)}"
         )
     pred = smoothness_by_body_part(predicted, fps, start_frame, "predicted")
     true = smoothness_by_body_part(target, fps, start_frame, "target")
