@@ -149,11 +149,10 @@ def run(args) -> int:
         max_head_gap=args.max_head_gap,
         require_hands=False,  # a masked model streams a hand never tracked; another is refused below
     )
-    never = [name for k, name in ((1, "left"), (2, "right")) if not bool(frames.valid[:, k].any())]
     model, frame, what = _load_model(args)
-    if never and not model.input_mask:
+    if frames.untracked_hands and not model.input_mask:  # stream_bodies refuses it too; here naming the log
         raise HeadsetInputError(
-            f"{args.log}: the {' and '.join(never)} hand is never tracked; {what} has no validity mask "
+            f"{args.log}: the {' and '.join(frames.untracked_hands)} hand is never tracked; {what} has no validity mask "
             "(input_mask) and needs a pose to hold (a masked model streams it)"
         )
     if frame == "pelvis":

@@ -60,6 +60,11 @@ class HeadsetInput:
     def num_frames(self) -> int:
         return int(self.times.shape[0])
 
+    @property
+    def untracked_hands(self) -> tuple[str, ...]:
+        """The hands ("left", "right") tracked in no frame: only a model with a validity mask streams them."""
+        return tuple(name for k, name in ((1, "left"), (2, "right")) if not bool(self.valid[:, k].any()))
+
 
 def log_to_stream(
     log: HeadsetLog, convention: str | None = None, offsets: TrackerOffsets | None = DEFAULT_OFFSETS
@@ -178,11 +183,9 @@ def stream_bodies(
     predictor = StreamingPredictor(model, jit=jit, canonicalize="headset")
     x = frames.poses.to(dtype=first.dtype, device=first.device)
     valid = None
-    never = [k for k in (1, 2) if not bool(frames.valid[:, k].any())]
-    if never and not getattr(model, "input_mask", False):
-        hands = " and ".join(("left", "right")[k - 1] for k in never)
+    if frames.untracked_hands and not getattr(model, "input_mask", False):
         raise HeadsetInputError(
-            f"stream_bodies: the {hands} hand is never tracked, and the model has no validity mask "
+            f"stream_bodies: the {' and '.join(frames.untracked_hands)} hand is never tracked, and the model has no validity mask "
             "(input_mask): it has no pose to hold"
         )
     if getattr(model, "input_mask", False):
